@@ -1,0 +1,29 @@
+# The two commands a newcomer runs: `make render` and `make test`.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+.PHONY: env render test bench models clean
+
+env: $(STAMP)
+
+$(STAMP): pyproject.toml setup.py mi_bezier_llvm.pth
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	# Editable installs skip setup.py's build_py hook: place the LLVM start-up hook by hand.
+	cp mi_bezier_llvm.pth "$$($(PY) -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/"
+	touch $(STAMP)
+
+render: $(STAMP)
+	$(PY) -m mi_bezier.gallery --default
+
+test: $(STAMP)
+	$(PY) -m pytest -n 2 -q tests
+
+bench: $(STAMP)
+	$(PY) benchmarks/bench_build.py
+
+clean:
+	rm -rf $(VENV) tests/_output

@@ -1,0 +1,159 @@
+"""Reading and writing Newell ``.bpt`` files, with degree elevation to bicubic.
+
+The format: the patch count, then per patch its degrees ``du dv`` and ``(du + 1)(dv + 1)``
+points ``x y z``, row by row: point number ``i*(dv + 1) + j`` is ``P[i][j]``, so ``u`` (degree
+``du``) runs over the rows. Degrees 1 to 3 are accepted; lower degrees are raised exactly to 3,
+so a bilinear or biquadratic patch keeps its shape. Whitespace, including line breaks, separates
+numbers; ``#`` starts a comment.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+
+
+class BptError(ValueError):
+    """A malformed ``.bpt`` file; the message names the file and the line or patch."""
+
+
+def load_bpt(filename) -> np.ndarray:
+    """Read a ``.bpt`` file.
+
+    Args:
+        filename: path of the file.
+
+    Returns:
+        ``control_points``: float64 array of shape ``(N, 4, 4, 3)``.
+
+    Raises:
+        BptError: for a missing, empty, truncated or malformed file, degrees outside 1..3,
+            non-finite coordinates, or a patch count that disagrees with the data.
+    """
+    filename = os.fspath(filename)
+    try:
+        with open(filename, "r", encoding="utf-8", errors="replace") as f:
+            text = f.read()
+    except OSError as e:
+        raise BptError(f"{filename}: cannot read the file ({e.strerror or e})") from None
+    return parse_bpt(text, filename)
+
+
+def parse_bpt(text: str, filename: str = "<string>") -> np.ndarray:
+    """Parse the text of a ``.bpt`` file; see :func:`load_bpt`."""
+    tokens = _Tokens(text, filename)
+    if tokens.exhausted():
+        raise BptError(f"{filename}: the file is empty (expected a patch count)")
+    count = tokens.integer("the patch count")
+    if count <= 0:
+        raise BptError(f"{filename}:{tokens.line}: the patch count must be positive, got {count}")
+    patches = np.empty((count, 4, 4, 3))
+    for k in range(count):
+        where = f"patch {k} of {count}"
+        if tokens.exhausted():
+            raise BptError(f"{filename}:{tokens.line}: the file ends after {k} patches, but "
+                           f"its first line announces {count}")
+        du = tokens.integer(f"the u degree of {where}")
+        dv = tokens.integer(f"the v degree of {where}")
+        for name, d in (("u", du), ("v", dv)):
+            if not 1 <= d <= 3:
+                raise BptError(f"{filename}:{tokens.line}: {where} has {name} degree {d}; "
+                               "degrees 1 to 3 are supported")
+        points = np.empty(((du + 1) * (dv + 1), 3))
+        for n in range(points.shape[0]):
+            for c in range(3):
+                points[n, c] = tokens.real(f"coordinate {'xyz'[c]} of point {n} of {where}")
+        patches[k] = elevate(points.reshape(du + 1, dv + 1, 3))
+    if not tokens.exhausted():
+        raise BptError(f"{filename}:{tokens.line}: unexpected data after the {count} patches "
+                       f"announced by the first line (is the patch count wrong?)")
+    return patches
+
+
+def elevate(points: np.ndarray) -> np.ndarray:
+    """Raise a patch of degree ``(du, dv)`` (1..3 each) exactly to bicubic.
+
+    Args:
+        points: array of shape ``(du + 1, dv + 1, 3)``.
+
+    Returns:
+        Array of shape ``(4, 4, 3)`` describing the same surface.
+    """
+    for axis in (0, 1):
+        while points.shape[axis] < 4:
+            points = _elevate_once(points, axis)
+    return points
+
+
+def _elevate_once(points: np.ndarray, axis: int) -> np.ndarray:
+    """One degree elevation along ``axis``: ``Q_k = k/(n+1) P_{k-1} + (1 - k/(n+1)) P_k``."""
+    P = np.moveaxis(points, axis, 0)
+    n = P.shape[0] - 1
+    Q = np.empty((n + 2,) + P.shape[1:])
+    Q[0], Q[n + 1] = P[0], P[n]
+    for k in range(1, n + 1):
+        a = k / (n + 1)
+        Q[k] = a * P[k - 1] + (1.0 - a) * P[k]
+    return np.moveaxis(Q, 0, axis)
+
+
+def write_bpt(filename, control_points) -> None:
+    """Write bicubic patches to a ``.bpt`` file that :func:`load_bpt` reads back exactly.
+
+    Args:
+        filename: path of the file to write.
+        control_points: array of shape ``(N, 4, 4, 3)``.
+    """
+    P = np.asarray(control_points, dtype=np.float64)
+    if P.ndim != 4 or P.shape[1:] != (4, 4, 3) or P.shape[0] == 0:
+        raise ValueError(f"control_points must have shape (N, 4, 4, 3), got {P.shape}")
+    lines = [str(P.shape[0])]
+    for patch in P:
+        lines.append("3 3")
+        lines += [" ".join(repr(float(x)) for x in point) for point in patch.reshape(16, 3)]
+    with open(os.fspath(filename), "w", encoding="utf-8") as f:
+        f.write("\n".join(lines) + "\n")
+
+
+class _Tokens:
+    """Whitespace-separated tokens of a text, each with its line number."""
+
+    def __init__(self, text: str, filename: str):
+        self.filename = filename
+        self.items = []
+        for number, line in enumerate(text.splitlines(), start=1):
+            for token in line.split("#", 1)[0].split():
+                self.items.append((token, number))
+        self.position = 0
+        self.line = 1
+
+    def exhausted(self) -> bool:
+        return self.position >= len(self.items)
+
+    def _next(self, what: str) -> str:
+        if self.exhausted():
+            raise BptError(f"{self.filename}:{self.line}: the file ends early: expected {what}")
+        token, self.line = self.items[self.position]
+        self.position += 1
+        return token
+
+    def integer(self, what: str) -> int:
+        token = self._next(what)
+        try:
+            return int(token)
+        except ValueError:
+            raise BptError(f"{self.filename}:{self.line}: expected {what} (an integer), "
+                           f"found '{token}'") from None
+
+    def real(self, what: str) -> float:
+        token = self._next(what)
+        try:
+            value = float(token)
+        except ValueError:
+            raise BptError(f"{self.filename}:{self.line}: expected {what} (a number), "
+                           f"found '{token}'") from None
+        if not math.isfinite(value):
+            raise BptError(f"{self.filename}:{self.line}: {what} is not finite ('{token}')")
+        return value

@@ -1,0 +1,191 @@
+"""The ``bezier`` shape plugin: bicubic Bézier patches as a Mitsuba mesh (the mesh backend).
+
+Mitsuba 3.9.1 lets Python subclass ``mi.Mesh`` only, and the scene sends rays of native
+integrators to Embree with the mesh's triangles. This shape therefore serves a certified,
+crack-free tessellation of its patches (:mod:`mi_bezier.tessellation`), so every integrator renders
+it, and keeps the patches themselves for the exact backend.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+import mitsuba as mi
+
+from . import _llvm
+from .bpt import BptError, load_bpt, parse_bpt
+from .tessellation import default_max_error, tessellate
+
+#: Properties the plugin reads itself; Mitsuba's ``Mesh`` base reads the rest of the shape's.
+_OWN_PROPERTIES = {"filename": str, "bpt": str, "control_points": None, "max_error": float}
+_BASE_PROPERTIES = {"to_world": None, "flip_normals": bool}
+_SOURCES = ("filename", "bpt", "control_points")
+
+
+class BezierShapeBase:
+    # The methods of the per-variant ``BezierShape(mi.Mesh)`` class (see :func:`shape_class`);
+    # they call ``mi.Mesh`` explicitly since ``super()`` would name this holder class.
+    """
+    Bicubic Bézier patches (:monosp:`bezier`)
+    ------------------------------------------
+
+    .. pluginparameters::
+
+     * - filename
+       - |string|
+       - A Newell ``.bpt`` file (patch count, then per patch ``du dv`` and the
+         ``(du+1)(dv+1)`` points, row by row). Degrees 1 to 3 are raised exactly to 3.
+         Relative paths are resolved like Mitsuba's other files.
+     * - bpt
+       - |string|
+       - The same text inline, for small scenes without a side file, e.g.
+         ``<string name="bpt" value="1  1 1  0 0 0  0 1 0  1 0 0  1 1 0"/>``.
+     * - control_points
+       - |tensor|
+       - From Python: an ``mi.TensorXf`` (or array) of shape ``(N, 4, 4, 3)``, ``P[i][j]`` with
+         ``u`` over ``i``.
+     * - max_error
+       - |float|
+       - Largest distance, in world units (after ``to_world``), between the triangles and the
+         surface; guaranteed, not sampled. (Default: 1e-4 of the bounding-box diagonal, below
+         a fifth of a pixel when the shape fills a 1080p frame.)
+     * - to_world
+       - |transform|
+       - Affine object-to-world transform. (Default: none)
+     * - flip_normals
+       - |bool|
+       - Negate the normals ``normalize(∂S/∂u × ∂S/∂v)``. (Default: false)
+
+    Exactly one of ``filename``, ``bpt`` and ``control_points`` gives the patches. Like any
+    Mitsuba shape it takes a nested ``bsdf``, an area ``emitter`` and ``interior`` /
+    ``exterior`` media. Texture coordinates are each patch's own ``(u, v)``.
+
+    The native integrators see the triangles: there ``si.prim_index`` is the triangle index,
+    and ``face_patch_index`` maps it to the patch.
+    """
+
+    def __init__(self, props):
+        _llvm.check_loaded(mi.variant())
+        self._where = f"bezier shape '{props.id()}'" if props.id() else "bezier shape"
+        self._check_properties(props)
+        control_points = self._read_patches(props)
+        to_world = props.get("to_world", None)
+        matrix = np.array(to_world.matrix, dtype=np.float64) if to_world is not None \
+            else np.eye(4)
+        if not np.allclose(matrix[3], [0, 0, 0, 1]):
+            raise ValueError(f"{self._where}: to_world must be affine (no projection)")
+        world = control_points @ matrix[:3, :3].T + matrix[:3, 3]
+        max_error = props.get("max_error", None)
+        if max_error is None:
+            max_error = default_max_error(world)
+        elif not max_error > 0.0:
+            raise ValueError(f"{self._where}: max_error must be positive, got {max_error}")
+        mesh = tessellate(world, max_error)
+
+        mi.Mesh.__init__(self, props.id() or "bezier", mesh.positions.shape[0], mesh.faces.shape[0],
+                         props, True, True)
+        params = mi.traverse(self)
+        for key, values in (("vertex_positions", mesh.positions), ("faces", mesh.faces),
+                            ("vertex_normals", mesh.normals),
+                            ("vertex_texcoords", mesh.texcoords)):
+            params[key] = type(params[key])(values.reshape(-1))  # the variant's buffer type
+        params.update()
+
+        #: ``(N, 4, 4, 3)`` float64 control points in object space, as given.
+        self.control_points = control_points
+        #: ``(N, 4, 4, 3)`` float64 control points in world space.
+        self.control_points_world = world
+        #: The :class:`~mi_bezier.tessellation.Tessellation` behind the triangles.
+        self.tessellation = mesh
+        #: ``(F,)`` int32: the patch of each triangle.
+        self.face_patch_index = mesh.face_patch_index
+
+    # ---- Input ----
+
+    def _check_properties(self, props):
+        for key in props.keys():
+            value = props[key]
+            if isinstance(value, mi.Object):
+                continue  # nested BSDF, emitter, media: the Mesh base takes them
+            expected = _OWN_PROPERTIES.get(key, _BASE_PROPERTIES.get(key, False))
+            if expected is False:
+                known = ", ".join(sorted(_OWN_PROPERTIES) + sorted(_BASE_PROPERTIES))
+                raise ValueError(f"{self._where}: unknown parameter '{key}' (known: {known})")
+            if expected is float and isinstance(value, (int, float)) \
+                    and not isinstance(value, bool):
+                continue
+            if expected is not None and not isinstance(value, expected):
+                raise TypeError(f"{self._where}: parameter '{key}' must be a "
+                                f"{expected.__name__}, got {type(value).__name__}")
+        given = [k for k in _SOURCES if props.has_property(k)]
+        if len(given) != 1:
+            raise ValueError(f"{self._where}: give exactly one of 'filename', 'bpt' or "
+                             f"'control_points' (got {', '.join(given) or 'none'})")
+
+    def _read_patches(self, props) -> np.ndarray:
+        if props.has_property("filename"):
+            name = props["filename"]
+            resolved = str(mi.Thread.thread().file_resolver().resolve(name))
+            return load_bpt(resolved)
+        if props.has_property("bpt"):
+            return parse_bpt(props["bpt"], f"{self._where}, parameter 'bpt'")
+        return validate_control_points(props["control_points"], self._where)
+
+    # ---- Mitsuba object protocol ----
+
+    def to_string(self):
+        return (f"BezierShape[patches={self.control_points.shape[0]}, "
+                f"triangles={self.tessellation.faces.shape[0]}, "
+                f"max_error={self.tessellation.max_error:.3g}]")
+
+
+def validate_control_points(value, where: str = "bezier shape") -> np.ndarray:
+    """Control points from Python as a float64 ``(N, 4, 4, 3)`` array, checked.
+
+    Args:
+        value: an ``mi.TensorXf``, a numpy array or anything ``numpy.asarray`` takes.
+        where: what to name in error messages.
+
+    Raises:
+        ValueError: wrong shape, no patches, or non-finite values (naming the first bad patch).
+    """
+    try:
+        array = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{where}: control_points must be an array of numbers ({e})") from None
+    if array.ndim == 1 and array.size % 48 == 0:
+        array = array.reshape(-1, 4, 4, 3)
+    if array.ndim != 4 or array.shape[1:] != (4, 4, 3) or array.shape[0] == 0:
+        raise ValueError(f"{where}: control_points must have shape (N, 4, 4, 3) with N >= 1, "
+                         f"got {array.shape}")
+    finite = np.isfinite(array).reshape(array.shape[0], -1).all(axis=1)
+    if not finite.all():
+        bad = int(np.flatnonzero(~finite)[0])
+        raise ValueError(f"{where}: control_points of patch {bad} are not finite")
+    return array
+
+
+_classes = {}
+
+
+def shape_class():
+    """The ``BezierShape`` class of the current variant (``mi.Mesh`` is per variant)."""
+    variant = mi.variant()
+    if variant not in _classes:
+        # nanobind types take a single base: copy the methods onto a subclass of mi.Mesh.
+        members = {k: v for k, v in vars(BezierShapeBase).items()
+                   if k not in ("__dict__", "__weakref__")}
+        _classes[variant] = type("BezierShape", (mi.Mesh,), members)
+    return _classes[variant]
+
+
+def register(variant=None) -> None:
+    """Register the ``bezier`` plugin in the current variant (nothing if none is set)."""
+    if mi.variant() is None:
+        return
+    _llvm.check_loaded(mi.variant())
+    cls = shape_class()
+    mi.register_shape("bezier", lambda props: cls(props))
+
+
+__all__ = ["BezierShapeBase", "BptError", "register", "shape_class", "validate_control_points"]
