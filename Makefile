@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml setup.py mi_bezier_llvm.pth
 	touch $(STAMP)
 
 render: $(STAMP)
-	$(PY) -m mi_bezier.gallery --default
+	$(PY) -m mi_bezier render scenes/showcase.xml -o renders/showcase.png
 
 test: $(STAMP)
 	$(PY) -m pytest -n 2 -q tests

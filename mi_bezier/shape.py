@@ -125,7 +125,7 @@ class BezierShapeBase:
     def _read_patches(self, props) -> np.ndarray:
         if props.has_property("filename"):
             name = props["filename"]
-            resolved = str(mi.Thread.thread().file_resolver().resolve(name))
+            resolved = str(mi.file_resolver().resolve(name))
             return load_bpt(resolved)
         if props.has_property("bpt"):
             return parse_bpt(props["bpt"], f"{self._where}, parameter 'bpt'")

@@ -1,0 +1,66 @@
+"""The shipped scenes load, contain their Bézier shapes and render tiny images."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import mi_bezier  # noqa: F401  (first: selects libLLVM, registers the plugin)
+import mitsuba as mi
+from mi_bezier import models
+from mi_bezier.bpt import load_bpt
+
+SCENES = Path(__file__).parents[1] / "scenes"
+TEAPOT = Path(__file__).parents[2] / "shared/data/teapot.bpt"
+TINY = dict(res_x=32, res_y=20, spp=4)
+
+
+@pytest.fixture(scope="module")
+def variant_llvm_ad_rgb():
+    if "llvm_ad_rgb" not in mi.variants():
+        pytest.skip("variant llvm_ad_rgb is not available")
+    mi.set_variant("llvm_ad_rgb")
+
+
+def bezier_shapes(scene):
+    return [s for s in scene.shapes() if type(s).__name__ == "BezierShape"]
+
+
+def render_tiny(scene):
+    image = np.array(mi.render(scene, seed=0))
+    assert image.shape == (TINY["res_y"], TINY["res_x"], 3)
+    assert np.all(np.isfinite(image))
+    assert image.mean() > 0.02
+    return image
+
+
+def test01_showcase(variant_llvm_ad_rgb):
+    scene = mi.load_file(str(SCENES / "showcase.xml"), **TINY)
+    assert len(bezier_shapes(scene)) == 5  # vase, bowl, bottle, torus, backdrop
+    image = render_tiny(scene)
+    # No black regions: every pixel sees the lit studio or an object.
+    assert np.all(image.sum(axis=-1) > 0.0)
+
+
+@pytest.mark.skipif(not TEAPOT.is_file(), reason=f"the Newell teapot is not at {TEAPOT}")
+def test02_teapot(variant_llvm_ad_rgb):
+    # The default `filename` (relative to the scene) must find the shared teapot.
+    scene = mi.load_file(str(SCENES / "teapot.xml"), **TINY)
+    shapes = bezier_shapes(scene)
+    assert len(shapes) == 2  # teapot and backdrop
+    # The teapot's own frame: z up, spout towards +x.
+    assert any(np.allclose(s.bbox().min, [-3.0, -2.0, 0.0], atol=0.02) and
+               np.allclose(s.bbox().max, [3.434, 2.0, 3.15], atol=0.02) for s in shapes)
+    render_tiny(scene)
+
+
+@pytest.mark.parametrize("name", ["vase", "bowl", "bottle", "torus", "backdrop"])
+def test03_scene_models_up_to_date(name):
+    # scenes/models/*.bpt come from `python -m mi_bezier.models scenes/models`.
+    path = SCENES / "models" / f"{name}.bpt"
+    assert path.is_file(), f"missing {path}: run python -m mi_bezier.models scenes/models"
+    control_points = load_bpt(path)
+    expected = models.MODELS[name]()
+    assert control_points.shape == expected.shape
+    assert np.array_equal(control_points, expected), \
+        f"{path} is stale: run python -m mi_bezier.models scenes/models"
