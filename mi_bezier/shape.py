@@ -117,17 +117,17 @@ class BezierShapeBase:
             if expected is not None and not isinstance(value, expected):
                 raise TypeError(f"{self._where}: parameter '{key}' must be a "
                                 f"{expected.__name__}, got {type(value).__name__}")
-        given = [k for k in _SOURCES if props.has_property(k)]
+        given = [k for k in _SOURCES if k in props]
         if len(given) != 1:
             raise ValueError(f"{self._where}: give exactly one of 'filename', 'bpt' or "
                              f"'control_points' (got {', '.join(given) or 'none'})")
 
     def _read_patches(self, props) -> np.ndarray:
-        if props.has_property("filename"):
+        if "filename" in props:
             name = props["filename"]
             resolved = str(mi.file_resolver().resolve(name))
             return load_bpt(resolved)
-        if props.has_property("bpt"):
+        if "bpt" in props:
             return parse_bpt(props["bpt"], f"{self._where}, parameter 'bpt'")
         return validate_control_points(props["control_points"], self._where)
 
