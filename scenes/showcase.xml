@@ -3,7 +3,7 @@
     on a studio floor: a glass vase, a gold bowl, a glossy bottle and a checkered torus.
 
     Parameters: spp, res_x, res_y, max_depth, e.g.
-        mitsuba scenes/showcase.xml -D spp=16 -D res_x=400 -D res_y=250
+        mi-bezier render scenes/showcase.xml -o showcase.png -D spp=16 -D res_x=400 -D res_y=250
     or mi.load_file('scenes/showcase.xml', spp=16, res_x=400, res_y=250).
     The models' z axis is up; their normals point outward, so no flip_normals is needed.
 -->

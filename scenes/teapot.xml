@@ -3,7 +3,7 @@
 
     Parameters: filename (the .bpt file, relative to this scene: by default the shared data
     folder next to the repository), spp, res_x, res_y, max_depth, e.g.
-        mitsuba scenes/teapot.xml -D spp=16 -D res_x=400 -D res_y=300
+        mi-bezier render scenes/teapot.xml -o teapot.png -D spp=16 -D res_x=400 -D res_y=300
     The teapot's z axis is up; its patch normals point inward, hence flip_normals.
 -->
 <scene version="3.0.0">

@@ -1,0 +1,600 @@
+"""The ``mi-bezier`` command line (also ``python -m mi_bezier``).
+
+Usage::
+
+    mi-bezier render SCENE.xml -o OUT.(exr|png) [--spp N] [--res WxH] [--integrator NAME]
+                     [--variant V] [--pass-spp N] [-D key=value ...]
+    mi-bezier convert IN.bpt -o OUT.(ply|obj) [--max-error E | --relative-error R]
+    mi-bezier info IN.bpt|SCENE.xml [--variant V] [-D key=value ...]
+    mi-bezier bench [NAME ...]
+
+Every command takes ``--debug`` (show tracebacks). Errors in the input (a missing file, bad XML,
+a malformed ``.bpt``, an error reported by Mitsuba's loader) print one line
+``mi-bezier: error: ...`` on stderr and exit with status 1; usage errors exit with status 2.
+
+``render`` details:
+
+- ``-D key=value`` replaces the scene's ``<default name="key" .../>`` (Mitsuba refuses keys the
+  scene does not declare, which catches typos).
+- ``--spp`` and ``--res`` go through the scene's own defaults when it declares them (``spp``;
+  ``res_x``/``res_y``, ``resx``/``resy`` or ``width``/``height``). Otherwise ``--res`` resizes the
+  film of the loaded sensor through ``mi.traverse`` (``film.size``, ``film.crop_size``): the
+  sensor type, its transform, filter and sampler are kept. Limitation of that fallback: a crop
+  window of the film is reset to the full frame, and a perspective camera keeps its horizontal
+  field of view (whatever its ``fov_axis``), so a new aspect ratio changes the vertical one.
+- ``--integrator NAME`` renders with ``mi.load_dict({'type': NAME})`` (that plugin's default
+  parameters) instead of the scene's integrator; a scene without one renders with ``path``.
+- The samples are taken in passes of ``--pass-spp`` (16) with seeds ``0, 1, 2, ...`` and
+  averaged, weighted by their sample counts. Ctrl-C finishes the current pass, then writes the
+  average of the passes done; a second Ctrl-C aborts at once.
+- PNG output is tonemapped to 8-bit sRGB; EXR output is linear float32.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import signal
+import subprocess
+import sys
+import time
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .bpt import BptError, load_bpt
+from .export import write_mesh
+from .tessellation import DEFAULT_RELATIVE_ERROR, default_max_error, tessellate
+
+PROG = "mi-bezier"
+DEFAULT_VARIANT = "llvm_ad_rgb"
+DEFAULT_PASS_SPP = 16
+#: Pairs of scene defaults recognised as the film resolution, in order of preference.
+RESOLUTION_DEFAULTS = (("res_x", "res_y"), ("resx", "resy"), ("width", "height"))
+#: Scripts ``bench`` runs from the repository's ``benchmarks/`` folder, when present.
+BENCHMARKS = ("bench_build.py", "bench_intersect.py")
+_EDGE_NAMES = ("v=0", "u=1", "v=1", "u=0")
+
+
+class CliError(Exception):
+    """An error in the user's input: reported as one line, exit status 1."""
+
+
+def main(argv=None) -> int:
+    """Run the command line.
+
+    Args:
+        argv: the arguments without the program name; default ``sys.argv[1:]``.
+
+    Returns:
+        The exit status: 0 on success, 1 for errors in the input, 2 for usage errors,
+        130 when interrupted.
+    """
+    parser = _parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # argparse: --help (0) or a usage error (2)
+        return e.code if isinstance(e.code, int) else 2
+    if args.command is None:
+        parser.print_usage(sys.stderr)
+        print(f"{PROG}: error: a command is required (render, convert, info, bench)",
+              file=sys.stderr)
+        return 2
+    try:
+        return args.run(args)
+    except (CliError, BptError, ValueError, RuntimeError, OSError, ET.ParseError) as e:
+        if args.debug:
+            raise
+        print(f"{PROG}: error: {_one_line(e)}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        if args.debug:
+            raise
+        print(f"\n{PROG}: interrupted", file=sys.stderr)
+        return 130
+
+
+# ---- Argument parsing ----
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=PROG, description="Bicubic Bézier patches for Mitsuba 3: render scenes, convert "
+        "and inspect .bpt files.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    # Repeated on each command; SUPPRESS keeps a --debug given before the command.
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="show tracebacks on errors")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    render = commands.add_parser(
+        "render", parents=[common], help="render a Mitsuba scene",
+        description="Render a Mitsuba scene in passes, with a progress bar; Ctrl-C writes the "
+        "passes done so far.")
+    render.add_argument("scene", metavar="SCENE.xml", help="Mitsuba scene file")
+    render.add_argument("-o", "--output", required=True, metavar="OUT.(exr|png)",
+                        type=_suffix_checker(".exr", ".png"),
+                        help="output image: .exr (linear) or .png (sRGB)")
+    render.add_argument("--spp", type=_positive_int, metavar="N",
+                        help="samples per pixel (default: the scene's sampler)")
+    render.add_argument("--res", type=_resolution, metavar="WxH",
+                        help="film resolution, e.g. 640x480")
+    render.add_argument("--integrator", metavar="NAME",
+                        help="integrator plugin to use instead of the scene's (e.g. path, direct)")
+    render.add_argument("--pass-spp", type=_positive_int, default=DEFAULT_PASS_SPP,
+                        metavar="N", help=f"samples per pass (default {DEFAULT_PASS_SPP})")
+    _add_scene_options(render)
+    render.set_defaults(run=_run_render)
+
+    convert = commands.add_parser(
+        "convert", parents=[common], help="tessellate a .bpt file to PLY or OBJ",
+        description="Write the certified tessellation of a .bpt file as a PLY or OBJ mesh.")
+    convert.add_argument("input", metavar="IN.bpt", help=".bpt patch file")
+    convert.add_argument("-o", "--output", required=True, metavar="OUT.(ply|obj)",
+                         type=_suffix_checker(".ply", ".obj"), help="output mesh")
+    tolerance = convert.add_mutually_exclusive_group()
+    tolerance.add_argument("--max-error", type=_positive_float, metavar="E",
+                           help="largest distance from the surface, in model units")
+    tolerance.add_argument("--relative-error", type=_positive_float, metavar="R",
+                           help="max_error as a fraction of the bounding-box diagonal "
+                           f"(default {DEFAULT_RELATIVE_ERROR:g})")
+    convert.set_defaults(run=_run_convert)
+
+    info = commands.add_parser(
+        "info", parents=[common], help="statistics of a .bpt file or of a scene's bezier shapes",
+        description="Patch count, bounding box, collapsed and shared edges, subdivision and "
+        "tessellation statistics (at the default max_error, or the shape's own in a scene).")
+    info.add_argument("input", metavar="IN.bpt|SCENE.xml", help=".bpt file or Mitsuba scene")
+    _add_scene_options(info)
+    info.set_defaults(run=_run_info)
+
+    bench = commands.add_parser(
+        "bench", parents=[common], help="run the benchmarks of a source checkout",
+        description="Run the scripts of the repository's benchmarks/ folder "
+        f"({', '.join(BENCHMARKS)}) and print their output.")
+    bench.add_argument("names", nargs="*", metavar="NAME",
+                       help="only these benchmarks (e.g. build, intersect)")
+    bench.set_defaults(run=_run_bench)
+    return parser
+
+
+def _add_scene_options(parser):
+    parser.add_argument("--variant", default=DEFAULT_VARIANT, metavar="V",
+                        help=f"Mitsuba variant (default {DEFAULT_VARIANT})")
+    parser.add_argument("-D", dest="define", action="append", default=[], type=_definition,
+                        metavar="key=value", help="replace a <default> of the scene (repeatable)")
+
+
+def _positive_int(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got '{text}'") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got '{text}'")
+    return value
+
+
+def _positive_float(text):
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got '{text}'") from None
+    if not (value > 0.0 and np.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got '{text}'")
+    return value
+
+
+def _resolution(text):
+    match = re.fullmatch(r"\s*(\d+)\s*[xX×]\s*(\d+)\s*", text)
+    if not match or min(int(match.group(1)), int(match.group(2))) <= 0:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 640x480, got '{text}'")
+    return int(match.group(1)), int(match.group(2))
+
+
+def _definition(text):
+    key, sep, value = text.partition("=")
+    if not sep or not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", key.strip()):
+        raise argparse.ArgumentTypeError(f"expected key=value, got '{text}'")
+    return key.strip(), value
+
+
+def _suffix_checker(*suffixes):
+    def check(text):
+        if Path(text).suffix.lower() not in suffixes:
+            raise argparse.ArgumentTypeError(
+                f"'{text}': the file name must end in {' or '.join(suffixes)}")
+        return text
+    return check
+
+
+# ---- render ----
+
+def _run_render(args) -> int:
+    scene_path = _existing_file(args.scene)
+    mi = _set_variant(args.variant)
+    declared = _declared_defaults(scene_path)
+    defaults = dict(args.define)
+    resize = None
+    if args.spp is not None and "spp" in declared:
+        defaults["spp"] = str(args.spp)
+    if args.res is not None:
+        names = next((pair for pair in RESOLUTION_DEFAULTS if set(pair) <= declared), None)
+        if names:
+            defaults[names[0]], defaults[names[1]] = (str(n) for n in args.res)
+        else:
+            resize = args.res
+
+    started = time.perf_counter()
+    scene = mi.load_file(str(scene_path), **defaults)
+    if not scene.sensors():
+        raise CliError(f"{scene_path}: the scene has no sensor")
+    sensor = scene.sensors()[0]
+    if resize is not None:
+        _resize_film(mi, sensor, *resize)
+    integrator = scene.integrator()
+    if args.integrator or integrator is None:  # mi.render needs one: "path" by default
+        integrator = mi.load_dict({"type": args.integrator or "path"})
+    loaded = time.perf_counter() - started
+
+    spp = args.spp or sensor.sampler().sample_count()
+    passes = [args.pass_spp] * (spp // args.pass_spp)
+    if spp % args.pass_spp:
+        passes.append(spp % args.pass_spp)
+    width, height = (int(n) for n in sensor.film().crop_size())
+    plural = "es" if len(passes) != 1 else ""
+    print(f"{scene_path.name}: {width}x{height}, {spp} spp in {len(passes)} pass{plural}, "
+          f"integrator {integrator.class_name()}, variant {args.variant} "
+          f"(loaded in {loaded:.2f} s)", file=sys.stderr)
+
+    def render_pass(index, pass_spp):
+        return np.array(mi.render(scene, sensor=sensor, integrator=integrator, seed=index,
+                                  spp=pass_spp), dtype=np.float64)
+
+    started = time.perf_counter()
+    image, done, interrupted = _render_passes(render_pass, passes, _Progress(spp))
+    elapsed = time.perf_counter() - started
+    if image is None:
+        print(f"{PROG}: interrupted before the first pass ended; nothing written",
+              file=sys.stderr)
+        return 130
+    _write_image(mi, image, args.output)
+    note = f" (interrupted: {done} of {spp} spp)" if interrupted else ""
+    print(f"wrote {args.output}: {width}x{height}, {done} spp{note}; "
+          f"render time {elapsed:.2f} s")
+    return 0
+
+
+def _render_passes(render_pass, passes, progress):
+    """Run ``render_pass(index, spp)`` for each pass and average the images.
+
+    The first Ctrl-C (SIGINT) sets a flag checked between passes, so the pass under way ends
+    and counts; a second one raises ``KeyboardInterrupt`` at once.
+
+    Returns:
+        ``(image, spp_done, interrupted)``, ``image`` ``None`` when no pass ended.
+    """
+    stop = []
+
+    def on_sigint(signum, frame):
+        if stop:
+            raise KeyboardInterrupt
+        stop.append(True)
+
+    try:
+        previous = signal.signal(signal.SIGINT, on_sigint)
+    except ValueError:  # not the main thread: a KeyboardInterrupt cannot come here anyway
+        previous = None
+    total, done = None, 0
+    try:
+        for index, pass_spp in enumerate(passes):
+            try:
+                image = render_pass(index, pass_spp)
+            except KeyboardInterrupt:
+                if previous is not None:  # the second Ctrl-C: abort
+                    raise
+                break
+            total = image * pass_spp if total is None else total + image * pass_spp
+            done += pass_spp
+            progress.update(done)
+            if stop:
+                break
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+        progress.close()
+    interrupted = done < sum(passes)
+    return (None if total is None else total / done), done, interrupted
+
+
+class _Progress:
+    """A one-line progress bar with ETA on stderr, redrawn with ``\\r``."""
+
+    WIDTH = 30
+
+    def __init__(self, total, stream=None):
+        self.total = total
+        self.stream = stream or sys.stderr
+        self.start = time.perf_counter()
+        self.first = None  # (time, done) after the first pass, which includes JIT compilation
+        self.drawn = False
+
+    def update(self, done):
+        now = time.perf_counter() - self.start
+        if self.first is None:
+            self.first = (now, done)
+        t0, d0 = self.first
+        # Rate from the passes after the first when there are some: compilation is not repeated.
+        rate = (done - d0) / (now - t0) if done > d0 and now > t0 else done / max(now, 1e-9)
+        eta = (self.total - done) / rate if rate > 0 else 0.0
+        filled = int(self.WIDTH * done / self.total)
+        bar = "#" * filled + "-" * (self.WIDTH - filled)
+        self.stream.write(f"\r[{bar}] {100 * done / self.total:3.0f}%  {done}/{self.total} spp  "
+                          f"{_clock(now)} elapsed  ETA {_clock(eta)} ")
+        self.stream.flush()
+        self.drawn = True
+
+    def close(self):
+        if self.drawn:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _clock(seconds):
+    seconds = int(round(seconds))
+    return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}" if seconds >= 3600 \
+        else f"{seconds // 60}:{seconds % 60:02d}"
+
+
+def _resize_film(mi, sensor, width, height):
+    """Change the film resolution of a loaded sensor (see the module docstring)."""
+    params = mi.traverse(sensor)
+    if "film.size" not in params:
+        raise CliError(f"--res: the sensor {sensor.class_name()} exposes no film.size; declare "
+                       "<default name=\"res_x\"/> and <default name=\"res_y\"/> in the scene "
+                       "instead")
+    params["film.size"] = mi.ScalarVector2u(width, height)
+    if "film.crop_size" in params:
+        params["film.crop_size"] = mi.ScalarVector2u(width, height)
+        params["film.crop_offset"] = mi.ScalarPoint2u(0, 0)
+    params.update()
+
+
+def _write_image(mi, image, filename):
+    """Write an ``(H, W, C)`` float image: EXR linear float32, PNG tonemapped 8-bit sRGB."""
+    path = Path(filename)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    image = np.ascontiguousarray(image, dtype=np.float32)
+    if path.suffix.lower() == ".png":
+        if image.shape[-1] > 4:  # AOV stacks: PNG keeps the first three channels
+            print(f"{PROG}: note: PNG keeps the first 3 of {image.shape[-1]} channels; use "
+                  ".exr for all", file=sys.stderr)
+            image = np.ascontiguousarray(image[..., :3])
+        bitmap = mi.Bitmap(image).convert(component_format=mi.Struct.Type.UInt8,
+                                          srgb_gamma=True)
+    else:
+        bitmap = mi.Bitmap(image)
+    bitmap.write(str(path))
+
+
+# ---- convert ----
+
+def _run_convert(args) -> int:
+    path = _existing_file(args.input)
+    control_points = load_bpt(path)
+    if args.max_error is not None:
+        max_error = args.max_error
+    elif args.relative_error is not None:
+        max_error = args.relative_error * _diagonal(control_points)
+    else:
+        max_error = default_max_error(control_points)
+    started = time.perf_counter()
+    mesh = tessellate(control_points, max_error)
+    built = time.perf_counter() - started
+    write_mesh(args.output, mesh, comment=(
+        f"mi_bezier {__version__}: {control_points.shape[0]} patches of {path.name}, "
+        f"max_error {mesh.max_error:.6g}, certified error {mesh.certified_error:.6g}"))
+    print(f"wrote {args.output}: {mesh.positions.shape[0]} vertices, {mesh.faces.shape[0]} "
+          f"triangles; certified error {mesh.certified_error:.3g} "
+          f"(max_error {mesh.max_error:.3g}), built in {built:.2f} s")
+    _warn_if_uncertified(mesh)
+    return 0
+
+
+# ---- info ----
+
+def _run_info(args) -> int:
+    path = _existing_file(args.input)
+    if path.suffix.lower() != ".xml":
+        if args.define:
+            raise CliError("-D applies to scene files only")
+        _describe(path.name, load_bpt(path))
+        return 0
+    mi = _set_variant(args.variant)
+    _declared_defaults(path)  # a clear message for malformed XML
+    scene = mi.load_file(str(path), **dict(args.define))
+    from .shape import shape_class
+    shapes = [s for s in scene.shapes() if isinstance(s, shape_class())]
+    print(f"{path.name}: {len(shapes)} bezier shape{'s' * (len(shapes) != 1)}")
+    for k, shape in enumerate(shapes):
+        name = f"shape '{shape.id()}'" if shape.id() else f"bezier shape {k}"
+        print()
+        _describe(name, shape.control_points_world, shape.tessellation.max_error)
+    return 0
+
+
+def _describe(name, control_points, max_error=None):
+    """Print the statistics of ``info`` for one set of ``(N, 4, 4, 3)`` control points."""
+    cp = np.asarray(control_points, dtype=np.float64)
+    default = default_max_error(cp)
+    max_error = default if max_error is None else max_error
+    started = time.perf_counter()
+    mesh = tessellate(cp, max_error)
+    built = time.perf_counter() - started
+    edges = edge_statistics(cp)
+    lo, hi = cp.reshape(-1, 3).min(0), cp.reshape(-1, 3).max(0)
+    h = mesh.hierarchy
+    depths = h.depth[h.leaves]
+    histogram = np.bincount(depths)
+    tolerance = f"{max_error:.3g}" + (
+        f" (default: {DEFAULT_RELATIVE_ERROR:g} of the diagonal)"
+        if np.isclose(max_error, default, rtol=1e-12, atol=0.0) else "")
+
+    print(f"{name}: {cp.shape[0]} patches")
+    print(f"  bounding box:    min {_vector(lo)}  max {_vector(hi)}  diagonal "
+          f"{np.linalg.norm(hi - lo):.4g} (of the control points)")
+    print(f"  collapsed edges: {len(edges['collapsed'])}"
+          + _listing(f"patch {p} {_EDGE_NAMES[e]}" for p, e in edges["collapsed"]))
+    print(f"  collapsed rows:  {len(edges['collapsed_inner'])} interior control-point rows or "
+          "columns" + _listing(edges["collapsed_inner"]))
+    print(f"  shared edges:    {edges['shared']} (joining {edges['shared_members']} patch "
+          f"edges); {edges['open']} open boundary edges; {edges['nonmanifold']} shared by "
+          "3 or more patches")
+    print(f"  subdivision:     {h.node_count} nodes, {h.leaves.size} leaves, depth "
+          f"{int(depths.min())}..{int(depths.max())}; leaves per depth "
+          + " ".join(f"{d}:{n}" for d, n in enumerate(histogram) if n))
+    print(f"  tessellation:    {mesh.positions.shape[0]} vertices, {mesh.faces.shape[0]} "
+          f"triangles, max_error {tolerance}, certified error {mesh.certified_error:.3g}, "
+          f"built in {built:.2f} s")
+    _warn_if_uncertified(mesh)
+
+
+def edge_statistics(control_points) -> dict:
+    """Collapsed, shared and open boundary curves of ``(N, 4, 4, 3)`` patches.
+
+    A boundary curve is collapsed when its four control points coincide (a pole). Two patch
+    edges are shared when their control points are equal, in either direction (the test the
+    tessellation uses to keep seams crack-free); collapsed edges are never counted as shared.
+
+    Returns:
+        A dict with ``collapsed`` (list of ``(patch, edge)``, edge ``0: v=0, 1: u=1, 2: v=1,
+        3: u=0``), ``collapsed_inner`` (descriptions of interior control-point rows or columns
+        that collapse to a point), ``shared`` (curves met by two or more patch edges),
+        ``shared_members`` (the patch edges on them), ``open`` (curves of one patch edge) and
+        ``nonmanifold`` (curves of three or more).
+    """
+    cp = np.asarray(control_points, dtype=np.float64)
+    curves = np.stack([cp[:, :, 0], cp[:, 3, :], cp[:, :, 3], cp[:, 0, :]], axis=1)
+    collapsed = np.all(curves == curves[:, :, :1], axis=(2, 3))            # (N, 4)
+    forward = curves.reshape(-1, 12)
+    backward = curves[:, :, ::-1].reshape(-1, 12)
+    # Canonical direction: the lexicographically smaller reading of the curve.
+    differ = forward != backward
+    first = np.argmax(differ, axis=1)
+    rows = np.arange(forward.shape[0])
+    flip = differ.any(axis=1) & (backward[rows, first] < forward[rows, first])
+    canonical = np.where(flip[:, None], backward, forward)[~collapsed.reshape(-1)]
+    if canonical.shape[0]:
+        _, counts = np.unique(canonical, axis=0, return_counts=True)
+    else:
+        counts = np.zeros(0, dtype=np.int64)
+
+    inner_rows = np.all(cp[:, 1:3, :] == cp[:, 1:3, :1], axis=(2, 3))     # (N, 2): i = 1, 2
+    inner_cols = np.all(cp[:, :, 1:3] == cp[:, :1, 1:3], axis=(1, 3))     # (N, 2): j = 1, 2
+    inner = [f"patch {p} row i={i + 1}" for p, i in zip(*np.nonzero(inner_rows))]
+    inner += [f"patch {p} column j={j + 1}" for p, j in zip(*np.nonzero(inner_cols))]
+    return dict(collapsed=[(int(p), int(e)) for p, e in zip(*np.nonzero(collapsed))],
+                collapsed_inner=inner,
+                shared=int(np.sum(counts >= 2)), shared_members=int(counts[counts >= 2].sum()),
+                open=int(np.sum(counts == 1)), nonmanifold=int(np.sum(counts >= 3)))
+
+
+def _listing(items, limit=8):
+    items = list(items)
+    if not items:
+        return ""
+    more = f", ... ({len(items) - limit} more)" if len(items) > limit else ""
+    return " (" + ", ".join(str(i) for i in items[:limit]) + more + ")"
+
+
+def _vector(v):
+    return "(" + ", ".join(f"{x:.4g}" for x in v) + ")"
+
+
+# ---- bench ----
+
+def _run_bench(args) -> int:
+    folder = Path(__file__).resolve().parents[1] / "benchmarks"
+    scripts = [folder / name for name in BENCHMARKS if (folder / name).is_file()]
+    if args.names:
+        wanted = {n if n.endswith(".py") else f"bench_{n.removeprefix('bench_')}.py"
+                  for n in args.names}
+        unknown = wanted - {s.name for s in scripts}
+        if unknown:
+            raise CliError(f"no benchmark {', '.join(sorted(unknown))} in {folder} "
+                           f"(available: {', '.join(s.name for s in scripts) or 'none'})")
+        scripts = [s for s in scripts if s.name in wanted]
+    if not scripts:
+        raise CliError(f"no benchmark scripts ({', '.join(BENCHMARKS)}) in {folder}: bench "
+                       "runs from a source checkout")
+    failed = []
+    for script in scripts:
+        print(f"== {script.name} ==", flush=True)
+        with subprocess.Popen([sys.executable, str(script)], cwd=folder.parent,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) as p:
+            for line in p.stdout:  # relayed line by line, so long benchmarks show progress
+                print(line, end="", flush=True)
+        if p.returncode:
+            failed.append(f"{script.name} (exit status {p.returncode})")
+    if failed:
+        raise CliError(f"benchmark failed: {', '.join(failed)}")
+    return 0
+
+
+# ---- Shared helpers ----
+
+def _existing_file(name) -> Path:
+    path = Path(name)
+    if not path.exists():
+        raise CliError(f"{name}: no such file")
+    if not path.is_file():
+        raise CliError(f"{name}: not a file")
+    return path
+
+
+def _set_variant(variant):
+    import mitsuba as mi
+    if variant not in mi.variants():
+        raise CliError(f"unknown or unavailable Mitsuba variant '{variant}' "
+                       f"(available: {', '.join(mi.variants())})")
+    mi.set_variant(variant)
+    return mi
+
+
+def _declared_defaults(path) -> set:
+    """Names of the ``<default>`` parameters a scene file declares (parses the XML)."""
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as e:
+        raise CliError(f"{path}: malformed XML: {e}") from None
+    return {element.get("name") for element in root.iter("default") if element.get("name")}
+
+
+def _diagonal(control_points) -> float:
+    points = np.asarray(control_points, dtype=np.float64).reshape(-1, 3)
+    return float(np.linalg.norm(points.max(0) - points.min(0)))
+
+
+def _warn_if_uncertified(mesh):
+    if mesh.certified_error > mesh.max_error:
+        print(f"{PROG}: warning: the subdivision reached its depth limit; the certified error "
+              f"{mesh.certified_error:.3g} exceeds max_error {mesh.max_error:.3g}",
+              file=sys.stderr)
+
+
+def _one_line(error) -> str:
+    """An exception as one readable line (Mitsuba's messages span lines and name C++ files)."""
+    text = str(error) or type(error).__name__
+    if isinstance(error, OSError) and error.filename and error.strerror:
+        text = f"{error.filename}: {error.strerror}"
+    # A Python plugin's exception reaches us inside Mitsuba's message with its traceback:
+    # keep Mitsuba's context and the exception's own last line.
+    head, marker, trace = text.partition("Traceback (most recent call last):")
+    if marker:
+        last = [line for line in trace.splitlines() if line.strip() and not line[0].isspace()]
+        text = head + (last[-1] if last else "")
+    text = re.sub(r"\[[\w.]+\.(?:cpp|h|py):\d+\]\s*", "", text)
+    return " ".join(text.split())
