@@ -49,7 +49,7 @@ def parse_bpt(text: str, filename: str = "<string>") -> np.ndarray:
     count = tokens.integer("the patch count")
     if count <= 0:
         raise BptError(f"{filename}:{tokens.line}: the patch count must be positive, got {count}")
-    patches = np.empty((count, 4, 4, 3))
+    patches = []  # not preallocated: the count is not trusted before the data is read
     for k in range(count):
         where = f"patch {k} of {count}"
         if tokens.exhausted():
@@ -65,11 +65,11 @@ def parse_bpt(text: str, filename: str = "<string>") -> np.ndarray:
         for n in range(points.shape[0]):
             for c in range(3):
                 points[n, c] = tokens.real(f"coordinate {'xyz'[c]} of point {n} of {where}")
-        patches[k] = elevate(points.reshape(du + 1, dv + 1, 3))
+        patches.append(elevate(points.reshape(du + 1, dv + 1, 3)))
     if not tokens.exhausted():
-        raise BptError(f"{filename}:{tokens.line}: unexpected data after the {count} patches "
-                       f"announced by the first line (is the patch count wrong?)")
-    return patches
+        raise BptError(f"{filename}:{tokens.next_line()}: unexpected data after the {count} "
+                       f"patches announced by the first line (is the patch count wrong?)")
+    return np.stack(patches)
 
 
 def elevate(points: np.ndarray) -> np.ndarray:
@@ -128,6 +128,10 @@ class _Tokens:
                 self.items.append((token, number))
         self.position = 0
         self.line = 1
+
+    def next_line(self) -> int:
+        """Line of the next unread token (the last line when all are read)."""
+        return self.items[self.position][1] if not self.exhausted() else self.line
 
     def exhausted(self) -> bool:
         return self.position >= len(self.items)

@@ -1,0 +1,100 @@
+"""Plugin basics: registration per variant, the three sources of patches, ids, nested objects."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import mi_bezier  # noqa: F401
+import mitsuba as mi
+from mi_bezier import parse_bpt, write_bpt
+
+QUAD = "1\n1 1\n-1 -1 0\n-1 1 0\n1 -1 0\n1 1 0\n"  # the square [-1, 1]^2, normal +z
+
+
+@pytest.mark.parametrize("variant", ["llvm_ad_rgb", "scalar_rgb", "llvm_ad_mono",
+                                     "llvm_ad_spectral"])
+def test01_registered_in_variants(variant):
+    from conftest import use_variant
+    use_variant(variant)
+    shape = mi.load_dict({"type": "bezier", "bpt": QUAD})
+    assert isinstance(shape, mi.Mesh) and type(shape).__name__ == "BezierShape"
+    assert shape.face_count() == 2 and shape.vertex_count() == 4
+    assert float(np.ravel(shape.surface_area())[0]) == pytest.approx(4.0)
+    scene = mi.load_dict({"type": "scene", "s": {"type": "bezier", "bpt": QUAD}})
+    si = scene.ray_intersect(mi.Ray3f(mi.Point3f(0.25, 0.5, 2.0), mi.Vector3f(0, 0, -1)))
+    assert np.allclose(np.ravel(si.t), 2.0) and np.allclose(np.ravel(si.n.z), 1.0)
+    assert np.allclose(np.ravel(si.uv.x), 0.625) and np.allclose(np.ravel(si.uv.y), 0.75)
+
+
+SNIPPET = """
+import sys
+{before}
+{after}
+for variant in sys.argv[1:]:
+    mi.set_variant(variant)
+    s = mi.load_dict({{"type": "bezier", "bpt": "1 1 1 0 0 0 1 0 0 0 1 0 1 1 0"}})
+    assert type(s).__name__ == "BezierShape", type(s)
+print("ok")
+"""
+
+
+@pytest.mark.parametrize("order", ["import_first", "variant_first"])
+def test02_import_before_or_after_variant(order):
+    variants = [v for v in ("scalar_rgb", "llvm_ad_rgb", "scalar_rgb") if v in mi.variants()]
+    first = "import mi_bezier\nimport mitsuba as mi"
+    then = f"import mitsuba as mi\nmi.set_variant({variants[0]!r})\nimport mi_bezier"
+    code = SNIPPET.format(before=first if order == "import_first" else then, after="")
+    result = subprocess.run([sys.executable, "-c", code] + variants, capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 0 and "ok" in result.stdout, result.stderr[-2000:]
+
+
+def test03_filename_relative_to_scene(variant_llvm_ad_rgb, tmp_path):
+    (tmp_path / "models").mkdir()
+    cp = np.random.default_rng(0).normal(size=(3, 4, 4, 3))
+    write_bpt(tmp_path / "models" / "three.bpt", cp)
+    xml = ('<scene version="3.0.0"><shape type="bezier" id="three">'
+           '<string name="filename" value="models/three.bpt"/></shape></scene>')
+    (tmp_path / "scene.xml").write_text(xml)
+    scene = mi.load_file(str(tmp_path / "scene.xml"))
+    (shape,) = scene.shapes()
+    np.testing.assert_array_equal(shape.control_points, cp)
+    assert shape.id() == "three"
+
+
+def test04_inline_bpt_and_control_points(variant_llvm_ad_rgb):
+    a = mi.load_dict({"type": "bezier", "bpt": QUAD})
+    np.testing.assert_array_equal(a.control_points, parse_bpt(QUAD))
+    cp = np.random.default_rng(1).normal(size=(2, 4, 4, 3)).astype(np.float32)
+    b = mi.load_dict({"type": "bezier", "control_points": mi.TensorXf(cp)})
+    assert b.control_points.shape == (2, 4, 4, 3) and b.control_points.dtype == np.float64
+    np.testing.assert_array_equal(b.control_points, cp)
+    np.testing.assert_array_equal(np.unique(b.face_patch_index), [0, 1])
+    assert b.face_patch_index.shape == (b.face_count(),)
+    xml = f'<scene version="3.0.0"><shape type="bezier"><string name="bpt" value="{QUAD}"/>' \
+          '</shape></scene>'
+    (c,) = mi.load_string(xml).shapes()
+    np.testing.assert_array_equal(c.control_points, a.control_points)
+
+
+def test05_id_and_nested_objects(variant_llvm_ad_rgb):
+    scene = mi.load_dict({
+        "type": "scene",
+        "patch": {"type": "bezier", "bpt": QUAD,
+                  "bsdf": {"type": "conductor"},
+                  "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 2.0}}},
+    })
+    (shape,) = scene.shapes()
+    assert shape.id() == "patch"
+    assert "Conductor" in type(shape.bsdf()).__name__ or "conductor" in str(shape.bsdf()).lower()
+    assert shape.is_emitter() and shape.emitter() is not None
+    assert len(scene.emitters()) == 1
+    xml = ('<scene version="3.0.0"><shape type="bezier" id="lamp">'
+           f'<string name="bpt" value="{QUAD}"/><bsdf type="diffuse"/>'
+           '<emitter type="area"><rgb name="radiance" value="1"/></emitter></shape></scene>')
+    (shape,) = mi.load_string(xml).shapes()
+    assert shape.id() == "lamp" and shape.is_emitter()
+    assert "diffuse" in str(shape.bsdf()).lower()
+    assert "BezierShape" in str(shape)
