@@ -20,6 +20,7 @@ import numpy as np
 
 from mi_bezier import models
 from mi_bezier.bpt import load_bpt
+from mi_bezier.shape import plain_mesh
 from mi_bezier.tessellation import default_max_error, tessellate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,19 +35,6 @@ def median_time(fn, runs):
         fn()
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
-
-
-def plain_mesh(tess):
-    """The same triangles as an ordinary Mitsuba mesh."""
-    mesh = mi.Mesh("plain", tess.positions.shape[0], tess.faces.shape[0],
-                   has_vertex_normals=True, has_vertex_texcoords=True)
-    params = mi.traverse(mesh)
-    params["vertex_positions"] = mi.Float(tess.positions.reshape(-1))
-    params["faces"] = mi.UInt32(tess.faces.reshape(-1))
-    params["vertex_normals"] = mi.Float(tess.normals.reshape(-1))
-    params["vertex_texcoords"] = mi.Float(tess.texcoords.reshape(-1))
-    params.update()
-    return mesh
 
 
 def scene_with(shape, lo, hi, res):

@@ -8,6 +8,7 @@ it, and keeps the patches themselves for the exact backend.
 
 from __future__ import annotations
 
+import drjit as dr
 import numpy as np
 
 import mitsuba as mi
@@ -84,12 +85,7 @@ class BezierShapeBase:
 
         mi.Mesh.__init__(self, props.id() or "bezier", mesh.positions.shape[0], mesh.faces.shape[0],
                          props, True, True)
-        params = mi.traverse(self)
-        for key, values in (("vertex_positions", mesh.positions), ("faces", mesh.faces),
-                            ("vertex_normals", mesh.normals),
-                            ("vertex_texcoords", mesh.texcoords)):
-            params[key] = type(params[key])(values.reshape(-1))  # the variant's buffer type
-        params.update()
+        fill_mesh_buffers(self, mesh)
 
         #: ``(N, 4, 4, 3)`` float64 control points in object space, as given.
         self.control_points = control_points
@@ -131,12 +127,73 @@ class BezierShapeBase:
             return parse_bpt(props["bpt"], f"{self._where}, parameter 'bpt'")
         return validate_control_points(props["control_points"], self._where)
 
+    # ---- Exact backend (for Python callers and the exact integrators) ----
+
+    def exact_intersector(self):
+        """The :class:`~mi_bezier.intersect.ExactIntersector` of the patches, built once."""
+        if getattr(self, "_exact", None) is None:
+            from .intersect import ExactIntersector
+            self._exact = ExactIntersector(self.control_points_world)
+        return self._exact
+
+    def ray_intersect_preliminary(self, ray, prim_index=0, active=True):
+        """Exact nearest hit with the patches as a ``mi.PreliminaryIntersection3f``.
+
+        ``t`` is ``inf`` on a miss, ``prim_uv`` the patch's ``(u, v)``, ``prim_index`` the
+        patch; ``ray.maxt`` is respected. ``prim_index`` (of the upstream signature) is
+        ignored: all patches are searched.
+        """
+        return self.exact_intersector().preliminary_intersection(ray, active, shape=self)
+
+    def ray_intersect(self, ray, ray_flags=mi.RayFlags.All, active=True):
+        """Exact nearest hit with the patches as a complete ``mi.SurfaceInteraction3f``.
+
+        ``t, p, n, sh_frame, uv, dp_du, dp_dv, prim_index`` (the patch), ``shape``, ``wi``,
+        ``time`` and ``wavelengths`` are filled from the patch itself at the hit; ``n`` is
+        ``normalize(∂S/∂u × ∂S/∂v)`` in world space (negated by ``flip_normals``, the limit
+        normal at poles). Lanes without a hit are invalid (``t = inf``).
+        """
+        exact = self.exact_intersector()
+        valid, t, uv, index = exact.intersect(ray, active)
+        si = dr.zeros(mi.SurfaceInteraction3f, dr.width(t))
+        exact.fill_surface_interaction(si, ray, t, uv, index, valid, self.has_flipped_normals())
+        si.shape = dr.select(valid, mi.ShapePtr(self), dr.zeros(mi.ShapePtr))
+        return si
+
+    def ray_test(self, ray, active=True):
+        """Whether each ray hits the patches before ``ray.maxt`` (exact; stops at any hit)."""
+        return self.exact_intersector().test(ray, active)
+
     # ---- Mitsuba object protocol ----
 
     def to_string(self):
         return (f"BezierShape[patches={self.control_points.shape[0]}, "
                 f"triangles={self.tessellation.faces.shape[0]}, "
                 f"max_error={self.tessellation.max_error:.3g}]")
+
+
+def fill_mesh_buffers(mesh, tessellation) -> None:
+    """Copy a :class:`~mi_bezier.tessellation.Tessellation` into the buffers of a ``mi.Mesh``.
+
+    The mesh must have been created with matching vertex and face counts (and with vertex
+    normals and texture coordinates, if it is to carry them).
+    """
+    params = mi.traverse(mesh)
+    for key, values in (("vertex_positions", tessellation.positions),
+                        ("faces", tessellation.faces),
+                        ("vertex_normals", tessellation.normals),
+                        ("vertex_texcoords", tessellation.texcoords)):
+        if key in params:
+            params[key] = type(params[key])(values.reshape(-1))  # the variant's buffer type
+    params.update()
+
+
+def plain_mesh(tessellation, name: str = "mesh"):
+    """The triangles of a tessellation as an ordinary ``mi.Mesh`` (e.g. as a baseline)."""
+    mesh = mi.Mesh(name, tessellation.positions.shape[0], tessellation.faces.shape[0],
+                   has_vertex_normals=True, has_vertex_texcoords=True)
+    fill_mesh_buffers(mesh, tessellation)
+    return mesh
 
 
 def validate_control_points(value, where: str = "bezier shape") -> np.ndarray:
@@ -186,6 +243,9 @@ def register(variant=None) -> None:
     _llvm.check_loaded(mi.variant())
     cls = shape_class()
     mi.register_shape("bezier", lambda props: cls(props))
+    from . import integrators
+    integrators.register()
 
 
-__all__ = ["BezierShapeBase", "BptError", "register", "shape_class", "validate_control_points"]
+__all__ = ["BezierShapeBase", "BptError", "fill_mesh_buffers", "plain_mesh", "register",
+           "shape_class", "validate_control_points"]

@@ -1,0 +1,16 @@
+"""Integrators that intersect ``bezier`` shapes exactly (Mitsuba 3.9.1 cannot call a Python
+intersection from its native integrators). Registered with the shape by ``import mi_bezier``.
+"""
+
+import mitsuba as mi
+
+from . import exact_aov, exact_path
+
+
+def register() -> None:
+    """Register ``exact_path`` and ``exact_aov`` in the current JIT variant."""
+    variant = mi.variant()
+    if variant is None or variant.startswith("scalar"):
+        return  # the exact intersection is one vectorized kernel: JIT variants only
+    exact_path.register()
+    exact_aov.register()

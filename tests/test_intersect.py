@@ -1,0 +1,521 @@
+"""Tests of the exact intersector against independent truth.
+
+Truth comes from closed forms (plane, bilinear and parabolic patches), from the float64 numpy
+reference in ``tests/reference.py`` (subdivision + Newton, written separately), and from the
+mesh backend's tessellation traced by Embree (hit/miss coverage). Each comparison prints its
+hit/miss agreement and worst ``|Δt|`` relative to the bounding-box diagonal (``pytest -s``).
+"""
+
+import math
+import os
+import sys
+
+import numpy as np
+import pytest
+
+import mi_bezier  # noqa: F401  (selects a working libLLVM before Mitsuba starts)
+import drjit as dr
+import mitsuba as mi
+
+sys.path.insert(0, os.path.dirname(__file__))
+import reference  # noqa: E402
+
+from mi_bezier.bpt import load_bpt  # noqa: E402
+from mi_bezier.intersect import ExactIntersector  # noqa: E402
+from mi_bezier.tessellation import tessellate
+from mi_bezier.shape import plain_mesh
+
+TEAPOT = "/work/shared/data/teapot.bpt"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def variant_llvm_ad_rgb():
+    mi.set_variant("llvm_ad_rgb")
+    yield
+
+
+# ---- Helpers ----
+
+def elevate_to_cubic(points):
+    """Exact degree elevation of a ``(du+1, dv+1, 3)`` Bézier net to ``(4, 4, 3)``."""
+    P = np.asarray(points, dtype=np.float64)
+    for axis in (0, 1):
+        while P.shape[axis] < 4:
+            A = np.moveaxis(P, axis, 0)
+            n = A.shape[0] - 1
+            Q = [A[0]] + [k / (n + 1) * A[k - 1] + (1 - k / (n + 1)) * A[k]
+                          for k in range(1, n + 1)] + [A[n]]
+            P = np.moveaxis(np.stack(Q), 0, axis)
+    return P
+
+
+def plane_patch():
+    """``S(u, v) = (u, v, 0)``."""
+    i, j = np.meshgrid(np.arange(4) / 3, np.arange(4) / 3, indexing="ij")
+    return np.stack([i, j, 0 * i], axis=-1)[None]
+
+
+def trace(X, o, d, maxt=None):
+    """Run the intersector on numpy rays; return numpy ``(valid, t, uv, index)``."""
+    ray = mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)))
+    if maxt is not None:
+        ray.maxt = mi.Float(np.broadcast_to(maxt, o.shape[:1]).astype(np.float32))
+    valid, t, uv, index = X.intersect(ray)
+    dr.eval(valid, t, uv, index)
+    return valid.numpy(), t.numpy(), uv.numpy().T, index.numpy()
+
+
+def diagonal(cp):
+    pts = cp.reshape(-1, 3)
+    return float(np.linalg.norm(pts.max(0) - pts.min(0)))
+
+
+def compare(name, cp, o, d, valid, t, ref, max_rel_dt=1e-4, max_bad_fraction=0.0,
+            excuse_grazing=0.0):
+    """Compare with the reference; excuse ambiguous (near-silhouette) rays, return stats."""
+    diag = diagonal(cp)
+    excused = ref["ambiguous"] | (ref["hit"] & (ref["cos"] < excuse_grazing))
+    disagree = valid != ref["hit"]
+    bad = disagree & ~excused
+    both = valid & ref["hit"]
+    with np.errstate(invalid="ignore"):
+        dt = np.abs(t - ref["t"])[both] * np.linalg.norm(d[both], axis=1) / diag
+    worst = float(dt.max()) if dt.size else 0.0
+    worst_clean = float(dt[~excused[both]].max()) if np.any(~excused[both]) else 0.0
+    print(f"\n[{name}] rays {len(valid)}, hits {int(ref['hit'].sum())}, agreement "
+          f"{1 - disagree.mean():.5f} ({int(disagree.sum())} differ, {int(bad.sum())} "
+          f"unexcused), worst |dt|/diag {worst:.2e} (non-grazing {worst_clean:.2e})")
+    assert bad.mean() <= max_bad_fraction, np.flatnonzero(bad)[:10]
+    assert worst_clean <= max_rel_dt
+    return worst
+
+
+def teapot():
+    return load_bpt(TEAPOT)
+
+
+def camera_rays(cp, count, seed, distance=3.0):
+    """Rays from random points on a sphere around the model towards random points in it."""
+    rng = np.random.default_rng(seed)
+    lo, hi = cp.reshape(-1, 3).min(0), cp.reshape(-1, 3).max(0)
+    centre, radius = 0.5 * (lo + hi), 0.5 * np.linalg.norm(hi - lo)
+    w = rng.normal(size=(count, 3))
+    o = centre + distance * radius * w / np.linalg.norm(w, axis=1, keepdims=True)
+    target = lo + rng.random((count, 3)) * (hi - lo)
+    return o, target - o
+
+
+def mesh_scene(cp, max_error):
+    """A plain Mitsuba mesh of the mesh backend's tessellation, in a scene."""
+    tess = tessellate(cp, max_error)
+    mesh = plain_mesh(tess, "m")
+    return mi.load_dict({"type": "scene", "m": mesh})
+
+
+# ---- Analytic patches ----
+
+def test01_plane_closed_form():
+    cp = plane_patch()
+    X = ExactIntersector(cp)
+    rng = np.random.default_rng(1)
+    n = 4000
+    target = np.stack([rng.uniform(-0.2, 1.2, n), rng.uniform(-0.2, 1.2, n), np.zeros(n)], 1)
+    w = rng.normal(size=(n, 3))
+    w[:, 2] = np.abs(w[:, 2]) + 0.05
+    o = target + w * rng.uniform(0.2, 3.0, (n, 1))
+    d = target - o
+    valid, t, uv, index = trace(X, o, d)
+    inside = np.all((target[:, :2] >= 0) & (target[:, :2] <= 1), axis=1)
+    margin = np.min(np.abs(np.concatenate([target[:, :2], 1 - target[:, :2]], 1)), axis=1)
+    clear = margin > 1e-5
+    assert np.all(valid[clear] == inside[clear])
+    # float32 rays: the error along the plane grows like |o| / cos(angle to the normal).
+    cos = np.abs(d[:, 2]) / np.linalg.norm(d, axis=1)
+    allowed = 1e-6 + 1e-6 * np.linalg.norm(o, axis=1) / cos
+    sel = valid & inside
+    assert np.all(np.abs(t[sel] - 1.0) * np.linalg.norm(d[sel], axis=1) < allowed[sel])
+    assert np.all(np.abs(uv[sel] - target[sel, :2]).max(1) < allowed[sel])
+    assert np.all(index[valid] == 0)
+    print(f"\n[plane] {n} rays, hit/miss agreement {np.mean(valid[clear] == inside[clear]):.5f}, "
+          f"worst |dt|/diag {np.abs(t[sel] - 1).max() / diagonal(cp):.2e}")
+
+
+def test02_bilinear_closed_form():
+    h = 0.7
+    corners = np.array([[[0, 0, 0], [0, 1, 0]], [[1, 0, 0], [1, 1, h]]], dtype=np.float64)
+    cp = elevate_to_cubic(corners)[None]        # S(u, v) = (u, v, h u v)
+    X = ExactIntersector(cp)
+    rng = np.random.default_rng(2)
+    n = 4000
+    x, y = rng.uniform(0.001, 0.999, n), rng.uniform(0.001, 0.999, n)
+    o = np.stack([x, y, np.full(n, 5.0)], 1)
+    d = np.tile([0.0, 0.0, -1.0], (n, 1))
+    valid, t, uv, _ = trace(X, o, d)
+    assert valid.all()
+    assert np.abs(t - (5.0 - h * x * y)).max() < 1e-5
+    assert np.abs(uv - np.stack([x, y], 1)).max() < 1e-5
+    # Oblique rays against the reference.
+    o, d = camera_rays(cp, 3000, 3)
+    valid, t, _, _ = trace(X, o, d)
+    compare("bilinear", cp, o, d, valid, t, reference.intersect(cp, o, d))
+
+
+def parabolic_patch(a=1.0):
+    """``S(u, v) = (2u - 1, v, a (2u - 1)²)``: a parabolic cylinder, exactly quadratic in u."""
+    x = np.array([-1.0, 0.0, 1.0])
+    z = np.array([a, -a, a])            # Bézier net of a x² on [-1, 1]
+    net = np.zeros((3, 2, 3))
+    for i in range(3):
+        for j in range(2):
+            net[i, j] = [x[i], j, z[i]]
+    return elevate_to_cubic(net)[None]
+
+
+def test03_parabolic_cylinder_closed_form():
+    a = 1.0
+    cp = parabolic_patch(a)
+    X = ExactIntersector(cp)
+    rng = np.random.default_rng(4)
+    n = 4000
+    # Rays in the x-z plane (y fixed): solve a x² = z for x = ox + s dx, z = oz + s dz.
+    o = np.stack([rng.uniform(-2, 2, n), rng.uniform(0.05, 0.95, n), rng.uniform(1.5, 3, n)], 1)
+    d = np.stack([rng.uniform(-1, 1, n), np.zeros(n), -np.ones(n)], 1)
+    A = a * d[:, 0] ** 2
+    B = 2 * a * o[:, 0] * d[:, 0] - d[:, 2]
+    C = a * o[:, 0] ** 2 - o[:, 2]
+    disc = B * B - 4 * A * C
+    roots = np.full((n, 2), np.inf)
+    ok = disc >= 0
+    sq = np.sqrt(np.where(ok, disc, 0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r1 = np.where(np.abs(A) > 1e-12, (-B - sq) / (2 * A), -C / B)
+        r2 = np.where(np.abs(A) > 1e-12, (-B + sq) / (2 * A), np.inf)
+    for k, r in enumerate((r1, r2)):
+        x = o[:, 0] + r * d[:, 0]
+        good = ok & (r > 0) & (np.abs(x) <= 1)
+        roots[:, k] = np.where(good, r, np.inf)
+    t_true = roots.min(1)
+    hit_true = np.isfinite(t_true)
+    x_hit = o[:, 0] + np.where(hit_true, t_true, 0) * d[:, 0]
+    clear = ~hit_true | (np.abs(np.abs(x_hit) - 1) > 1e-4)
+    valid, t, uv, _ = trace(X, o, d)
+    assert np.all(valid[clear] == hit_true[clear])
+    both = valid & hit_true
+    worst = np.abs(t[both] - t_true[both]).max()
+    print(f"\n[parabolic] {n} rays, agreement {np.mean(valid == hit_true):.5f}, worst |dt|/diag "
+          f"{worst / diagonal(cp):.2e}")
+    assert worst < 1e-5 * diagonal(cp) * 10
+
+
+def test04_folded_patch_nearest_root():
+    """An S-shaped patch that a vertical ray crosses three times: the nearest root wins."""
+    # z = 0 plane folded over in x: x(u) runs 0 → 1 → 0 → 1 with height rising.
+    net = np.zeros((4, 2, 3))
+    xs, zs = [0.0, 2.2, -1.2, 1.0], [0.0, 0.0, 1.0, 1.0]
+    for i in range(4):
+        for j in range(2):
+            net[i, j] = [xs[i], j, zs[i]]
+    cp = elevate_to_cubic(net)[None]
+    X = ExactIntersector(cp)
+    rng = np.random.default_rng(5)
+    n = 3000
+    o = np.stack([rng.uniform(0.0, 1.0, n), rng.uniform(0.05, 0.95, n), np.full(n, 3.0)], 1)
+    d = np.stack([rng.uniform(-0.3, 0.3, n), rng.uniform(-0.1, 0.1, n), -np.ones(n)], 1)
+    ref = reference.intersect(cp, o, d)
+    valid, t, _, _ = trace(X, o, d)
+    compare("folded", cp, o, d, valid, t, ref, max_bad_fraction=0.0)
+    # From below the nearest root is the lowest sheet.
+    o2 = o.copy()
+    o2[:, 2] = -2.0
+    d2 = -d
+    ref2 = reference.intersect(cp, o2, d2)
+    valid2, t2, _, _ = trace(X, o2, d2)
+    compare("folded from below", cp, o2, d2, valid2, t2, ref2)
+
+
+# ---- The teapot ----
+
+def test05_teapot_against_reference():
+    cp = teapot()
+    X = ExactIntersector(cp)
+    o, d = camera_rays(cp, 6000, 6)
+    ref = reference.intersect(cp, o, d)
+    valid, t, uv, index = trace(X, o, d)
+    compare("teapot", cp, o, d, valid, t, ref, max_bad_fraction=0.0, excuse_grazing=0.01)
+    both = valid & ref["hit"] & (index == ref["patch"])
+    assert np.abs(uv[both] - np.stack([ref["u"], ref["v"]], 1)[both]).max() < 1e-3
+
+
+def test06_teapot_mesh_coverage():
+    """Hit/miss agrees with Embree on a fine tessellation except at silhouettes."""
+    cp = teapot()
+    diag = diagonal(cp)
+    X = ExactIntersector(cp)
+    scene = mesh_scene(cp, 1e-5 * diag)
+    res = 160
+    sensor = mi.load_dict({
+        "type": "perspective", "fov": 40,
+        "to_world": mi.ScalarTransform4f().look_at(origin=[2, -8, 5], target=[0.2, 0, 1.4],
+                                                   up=[0, 0, 1]),
+        "film": {"type": "hdrfilm", "width": res, "height": res}})
+    idx = dr.arange(mi.UInt32, res * res)
+    # Jittered pixel positions: avoid rays aligned with rows of mesh vertices.
+    pos = (mi.Point2f(mi.Float(idx % res), mi.Float(idx // res)) + 0.37) / res
+    ray, _ = sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5))
+    valid, t, _, _ = X.intersect(ray)
+    pi = scene.ray_intersect_preliminary(ray)
+    ve, vm = valid.numpy(), pi.is_valid().numpy()
+    te, tm = t.numpy(), pi.t.numpy()
+    both = ve & vm
+    dt = np.abs(te[both] - tm[both]) / diag
+    print(f"\n[teapot vs mesh 1e-5] rays {res * res}, hits {int(vm.sum())}, agreement "
+          f"{np.mean(ve == vm):.5f}, median |dt|/diag {np.median(dt):.1e}, "
+          f"99.9% {np.quantile(dt, 0.999):.1e}")
+    # Along grazing rays the mesh's 1e-5 chordal error grows like 1 / cos: look at quantiles.
+    assert np.mean(ve != vm) < 2e-3
+    assert np.median(dt) < 1e-5 and np.quantile(dt, 0.99) < 1e-4
+
+
+def test07_seams():
+    """Rays aimed exactly at shared patch edges, at several crossing angles, all hit."""
+    cp = teapot()
+    X = ExactIntersector(cp)
+    rng = np.random.default_rng(7)
+    # Points on the v = 1 / u = 1 edges of every patch, where most teapot patches meet.
+    s = np.linspace(0.05, 0.95, 7)
+    targets, normals = [], []
+    for P in cp:
+        for fixed_u in (0.0, 1.0):
+            for w in s:
+                S, S_u, S_v = reference.evaluate(P[None], np.array([fixed_u]), np.array([w]))
+                targets.append(S[0])
+                normals.append(np.cross(S_u[0], S_v[0]))
+        for fixed_v in (0.0, 1.0):
+            for w in s:
+                S, S_u, S_v = reference.evaluate(P[None], np.array([w]), np.array([fixed_v]))
+                targets.append(S[0])
+                normals.append(np.cross(S_u[0], S_v[0]))
+    targets, normals = np.array(targets), np.array(normals)
+    keep = np.linalg.norm(normals, axis=1) > 1e-9
+    targets = targets[keep]
+    normals = normals[keep] / np.linalg.norm(normals[keep], axis=1, keepdims=True)
+    # Directions at 0°, 30°, 60°, 80° from the normal, from outside (-n is outside for the
+    # teapot, whose normals point inward), so that nothing else is in the way near the target.
+    origins, dirs, expect = [], [], []
+    for angle in (0, 30, 60, 80):
+        w = rng.normal(size=targets.shape)
+        w -= np.sum(w * normals, 1, keepdims=True) * normals
+        w /= np.linalg.norm(w, axis=1, keepdims=True)
+        a = math.radians(angle)
+        back = -normals * math.cos(a) + w * math.sin(a)
+        origins.append(targets + 1e-2 * back)
+        dirs.append(-back)
+        expect.append(np.full(len(targets), 1e-2))
+    o, d = np.concatenate(origins), np.concatenate(dirs)
+    ref = reference.intersect(cp, o, d)
+    valid, t, _, _ = trace(X, o, d)
+    # The reference may find the surface nearer (a concave neighbour); it must find a hit.
+    assert ref["hit"].all()
+    compare("seams", cp, o, d, valid, t, ref, max_bad_fraction=0.0)
+    assert valid.all()
+
+
+def test08_poles():
+    """Rays at the collapsed edges of the lid and bottom: hits with a finite, unit normal."""
+    cp = teapot()
+    X = ExactIntersector(cp)
+    flat = cp.reshape(len(cp), 4, 4, 3)
+    poles = []
+    for P in flat:
+        for edge in (P[0, :], P[3, :], P[:, 0], P[:, 3]):
+            if np.allclose(edge, edge[0]):
+                poles.append(edge[0])
+    poles = np.unique(np.round(np.array(poles), 9), axis=0)
+    assert len(poles) >= 2
+    rng = np.random.default_rng(8)
+    o, d = [], []
+    for p in poles:
+        for _ in range(200):
+            w = rng.normal(size=3)
+            w /= np.linalg.norm(w)
+            jitter = rng.normal(size=3) * 1e-3
+            o.append(p + 4.0 * w)
+            d.append(p + jitter - o[-1])
+    o, d = np.array(o), np.array(d)
+    ref = reference.intersect(cp, o, d)
+    valid, t, uv, index = trace(X, o, d)
+    compare("poles", cp, o, d, valid, t, ref, excuse_grazing=0.01)
+    ray = mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)))
+    g = X.surface_interaction(ray, mi.Float(t), mi.Point2f(*uv.T), mi.UInt32(index),
+                              mi.Bool(valid))
+    n = g["n"].numpy().T[valid]
+    assert np.all(np.isfinite(n))
+    assert np.allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-4)
+    # Exactly at the pole parameters too.
+    uvp = mi.Point2f(mi.Float([0.0, 0.0, 1.0]), mi.Float([0.0, 0.5, 1.0]))
+    for k in range(len(cp)):
+        g = X.surface_interaction(ray, mi.Float(1.0), uvp, mi.UInt32(k), True)
+        assert np.all(np.isfinite(g["n"].numpy()))
+
+
+def test09_scales_and_transforms():
+    """Scaled (1e-3, 1e4), rotated and translated teapots: results transform along."""
+    cp0 = teapot()
+    o0, d0 = camera_rays(cp0, 1500, 9)
+    ref = reference.intersect(cp0, o0, d0)
+    rng = np.random.default_rng(9)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    for scale, shift in ((1e-3, 0.0), (1e4, 0.0), (1.0, 50.0), (0.5, -3.0)):
+        R = q * scale
+        c = np.array([shift, -shift, 0.5 * shift])
+        cp = cp0 @ R.T + c
+        o, d = o0 @ R.T + c, d0 @ R.T
+        X = ExactIntersector(cp)
+        valid, t, _, _ = trace(X, o, d)
+        compare(f"teapot x{scale:g} +{shift:g}", cp, o, d, valid, t, ref, max_rel_dt=2e-4,
+                max_bad_fraction=0.0, excuse_grazing=0.01)
+
+
+def test10_grazing_rays():
+    """Rays nearly tangent to the parabolic cylinder: no holes, no false hits."""
+    a = 1.0
+    cp = parabolic_patch(a)
+    X = ExactIntersector(cp)
+    rng = np.random.default_rng(10)
+    n = 4000
+    # Tangent lines of z = a x² at x0 have slope 2 a x0; shift them up or down by a little.
+    x0 = rng.uniform(-0.9, 0.9, n)
+    offset = rng.choice([-1, 1], n) * 10 ** rng.uniform(-6, -2, n)
+    slope = 2 * a * x0
+    d = np.stack([np.ones(n), np.zeros(n), slope], 1)
+    o = np.stack([x0 - 2, rng.uniform(0.05, 0.95, n), a * x0 ** 2 - 2 * slope + offset], 1)
+    ref = reference.intersect(cp, o, d)
+    valid, t, _, _ = trace(X, o, d)
+    # Above the tangent (offset > 0) the line crosses the convex parabola twice; below, misses.
+    truth = offset > 0
+    # Rays within the residual tolerance (~1e-5 of the diagonal) of the surface may go
+    # either way.
+    distance = np.abs(offset) / np.sqrt(1 + slope ** 2)
+    clear = distance > 1e-5 * diagonal(cp)
+    print(f"\n[grazing] {n} rays, agreement with truth {np.mean(valid == truth):.5f} "
+          f"(clear {np.mean(valid[clear] == truth[clear]):.5f})")
+    assert np.all(valid[clear] == truth[clear])
+    # Near a tangency the two roots merge and t is ill-conditioned (|dt| ~ sqrt(distance)).
+    ref_clear = {k: v[clear] for k, v in ref.items()}
+    compare("grazing (clear)", cp, o[clear], d[clear], valid[clear], t[clear], ref_clear,
+            max_rel_dt=1e-2, max_bad_fraction=0.0)
+
+
+def test11_spawned_rays_do_not_rehit():
+    """A ray spawned from a hit (``si.spawn_ray``) does not find the same point again."""
+    cp = teapot()
+    X = ExactIntersector(cp)
+    o, d = camera_rays(cp, 4000, 11)
+    valid, t, uv, index = trace(X, o, d)
+    o, d, t, uv, index = o[valid], d[valid], t[valid], uv[valid], index[valid]
+    ray = mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)))
+    si = dr.zeros(mi.SurfaceInteraction3f, len(t))
+    si = X.fill_surface_interaction(si, ray, mi.Float(t), mi.Point2f(*uv.T), mi.UInt32(index))
+    rng = np.random.default_rng(12)
+    w = rng.normal(size=(len(t), 3))
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    spawned = si.spawn_ray(mi.Vector3f(*w.T.astype(np.float32)))
+    valid2, t2, _, _ = X.intersect(spawned)
+    p = si.p.numpy().T
+    t2 = t2.numpy()
+    hit_p = spawned.o.numpy().T + t2[:, None] * w
+    dist = np.linalg.norm(hit_p - p, axis=1)
+    so, sd = spawned.o.numpy().T.astype(np.float64), spawned.d.numpy().T.astype(np.float64)
+    ref = reference.intersect(cp, so, sd)
+    # A re-hit: a hit near the origin where the surface, seen from the spawned origin, has
+    # none (concave neighbourhoods legitimately give nearby hits, which the reference sees).
+    diag = diagonal(cp)
+    same = np.abs(np.where(ref["hit"], ref["t"], 0.0) - np.where(valid2.numpy(), t2, 0.0))
+    rehit = valid2.numpy() & (dist < 1e-3 * diag) & ~(ref["hit"] & (same < 1e-4 * diag))
+    print(f"\n[spawn] {len(t)} spawned rays, {int(rehit.sum())} re-hit their origin")
+    assert not rehit.any()
+    # The rest agree with the reference from the same origins.
+    compare("spawned", cp, so, sd, valid2.numpy(), t2, ref, max_bad_fraction=2e-3,
+            excuse_grazing=0.01)
+
+
+def test12_degenerate_rays_and_maxt():
+    cp = teapot()
+    X = ExactIntersector(cp)
+    nan, inf = float("nan"), float("inf")
+    o = np.array([[0, -8, 1.5], [0, -8, 1.5], [0, -8, 1.5], [nan, 0, 0], [inf, 0, 0],
+                  [0, -8, 1.5]], dtype=np.float64)
+    d = np.array([[0, 0, 0], [nan, 1, 0], [inf, 1, 0], [0, 1, 0], [0, 1, 0], [0, 1, 0]],
+                 dtype=np.float64)
+    valid, t, uv, index = trace(X, o, d)
+    assert not valid[:5].any() and valid[5]
+    assert np.all(np.isinf(t[:5])) and np.all(np.isfinite(uv))
+    # maxt just below / above the hit distance.
+    t_hit = t[5]
+    v2, t2, _, _ = trace(X, o[5:6].repeat(2, 0), d[5:6].repeat(2, 0),
+                         maxt=np.array([t_hit * 0.999, t_hit * 1.001]))
+    assert not v2[0] and v2[1] and abs(t2[1] - t_hit) < 1e-5
+    # A ray starting beyond the model, pointing away, misses; test() agrees with intersect().
+    o3, d3 = camera_rays(cp, 2000, 13)
+    valid3, _, _, _ = trace(X, o3, d3)
+    ray = mi.Ray3f(mi.Point3f(*o3.T.astype(np.float32)), mi.Vector3f(*d3.T.astype(np.float32)))
+    assert np.all(X.test(ray).numpy() == valid3)
+    ray.d = -ray.d
+    assert not X.intersect(ray)[0].numpy().any()
+
+
+def test13_surface_interaction():
+    cp = teapot()
+    X = ExactIntersector(cp)
+    o, d = camera_rays(cp, 2000, 14)
+    valid, t, uv, index = trace(X, o, d)
+    ray = mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)))
+    args = (ray, mi.Float(t), mi.Point2f(*uv.T), mi.UInt32(index), mi.Bool(valid))
+    g = X.surface_interaction(*args)
+    g_flip = X.surface_interaction(*args, flip_normals=True)
+    p, n = g["p"].numpy().T[valid], g["n"].numpy().T[valid]
+    S, S_u, S_v = reference.evaluate(cp[index[valid]], uv[valid, 0], uv[valid, 1])
+    diag = diagonal(cp)
+    assert np.abs(p - S).max() < 1e-5 * diag
+    # p agrees with the ray at t.
+    assert np.abs(p - (o + t[:, None] * d)[valid]).max() < 1e-4 * diag
+    N = np.cross(S_u, S_v)
+    good = np.linalg.norm(N, axis=1) > 1e-6
+    N = N[good] / np.linalg.norm(N[good], axis=1, keepdims=True)
+    assert np.abs(n[good] - N).max() < 1e-3
+    assert np.allclose(g_flip["n"].numpy().T[valid], -n)
+    assert np.allclose(g["dp_du"].numpy().T[valid], S_u, atol=1e-4 * diag)
+    assert np.allclose(g["dp_dv"].numpy().T[valid], S_v, atol=1e-4 * diag)
+    assert np.all(np.isinf(g["t"].numpy()[~valid]))
+    si = X.fill_surface_interaction(dr.zeros(mi.SurfaceInteraction3f, len(t)), *args)
+    assert np.allclose(si.sh_frame.n.numpy().T[valid], n)
+    wi = si.wi.numpy().T[valid]
+    assert np.allclose(np.linalg.norm(wi, axis=1), 1.0, atol=1e-4)
+    pi = X.preliminary_intersection(ray)
+    assert np.all(np.isfinite(pi.t.numpy()) == valid)
+    assert np.allclose(pi.t.numpy()[valid], t[valid])
+
+
+@pytest.mark.parametrize("variant", ["llvm_ad_mono", "llvm_ad_spectral", "llvm_ad_spectral_polarized"])
+def test14_variants(variant):
+    cp = teapot()
+    X = ExactIntersector(cp)
+    o, d = camera_rays(cp, 500, 15)
+    mi.set_variant("llvm_ad_rgb")
+    v_rgb, t_rgb, _, _ = trace(X, o, d)
+    try:
+        mi.set_variant(variant)
+        v, t, uv, index = trace(X, o, d)
+        assert np.all(v == v_rgb) and np.allclose(t[v], t_rgb[v])
+    finally:
+        mi.set_variant("llvm_ad_rgb")
+
+
+def test15_scalar_variant_is_refused():
+    X = ExactIntersector(plane_patch())
+    try:
+        mi.set_variant("scalar_rgb")
+        with pytest.raises(NotImplementedError):
+            X.intersect(mi.Ray3f([0.5, 0.5, 1], [0, 0, -1]))
+    finally:
+        mi.set_variant("llvm_ad_rgb")
