@@ -1,0 +1,176 @@
+"""The exact integrators (`exact_path`, `exact_aov`): Bézier shapes intersected exactly, never
+through their triangles; mixed with ordinary shapes; lights, textures and transforms.
+
+Truths: closed-form graphs (see ``test_integrators``), Mitsuba's own spheres, and Mitsuba's
+native ``path`` on the same scene (same camera rays for the same seed)."""
+
+import numpy as np
+import pytest
+
+import mi_bezier  # noqa: F401
+import drjit as dr
+import mitsuba as mi
+
+from test_integrators import RES, graph_truth, orthographic, pixel_rays
+
+
+def coarse_graph(name, max_error):
+    from test_integrators import bezier
+    return bezier(name, max_error=max_error)
+
+
+def aov_image(scene_dict, aovs, spp=1, seed=0):
+    integrator = mi.load_dict({"type": "exact_aov", "aovs": aovs})
+    return np.array(mi.render(mi.load_dict(scene_dict), integrator=integrator, spp=spp,
+                              seed=seed))
+
+
+def pixel_range(values, hit):
+    """Per-pixel min and max of a truth over the pixel's ray lattice (hits only)."""
+    lo = np.where(hit, values, np.inf).min(axis=2)
+    hi = np.where(hit, values, -np.inf).max(axis=2)
+    return lo, hi
+
+
+def test01_exact_not_triangles(variant_llvm_ad_rgb):
+    """With a very coarse tessellation the exact depth still matches the closed form, while
+    native `aov` (which sees the triangles) visibly does not: the triangles are never used."""
+    sensor = orthographic()
+    scene = {"type": "scene", "sensor": sensor, "ridge": coarse_graph("ridge", 0.05)}
+    exact = aov_image(scene, "dd:depth")[..., -1]
+    native = np.array(mi.render(mi.load_dict(scene), spp=1, integrator=mi.load_dict(
+        {"type": "aov", "aovs": "dd:depth"})))[..., -1]
+    o, d = pixel_rays(sensor)
+    hit, depth, _, _ = graph_truth("ridge", o, d)
+    inside = hit.all(axis=2)
+    lo, hi = pixel_range(depth, hit)
+    eps = 2e-4
+    assert np.all((exact[inside] >= lo[inside] - eps) & (exact[inside] <= hi[inside] + eps))
+    native_err = np.maximum(lo - native, native - hi)[inside]
+    assert native_err.max() > 10 * eps, "the coarse mesh should differ: the test lost its power"
+
+
+def test02_mixed_with_ordinary_shapes(variant_llvm_ad_rgb):
+    """A Mitsuba sphere in front of a Bézier plane: the nearer surface wins per pixel, and
+    `prim_index` is the patch index on the Bézier shape."""
+    from test_integrators import bezier
+    sensor = orthographic()
+    centre, radius = np.array([0.3, -0.2, 1.0]), 0.4
+    sphere = {"type": "sphere", "center": centre.tolist(), "radius": radius}
+    scene = {"type": "scene", "sensor": sensor, "plane": bezier("plane"), "ball": sphere}
+    image = aov_image(scene, "dd:depth,pi:prim_index")
+    depth, prim = image[..., -2], image[..., -1]
+
+    o, d = pixel_rays(sensor)                       # (res, res, 25, 3): lattice per pixel
+    hit_plane, t_plane, _, _ = graph_truth("plane", o, d)
+    t_plane = np.where(hit_plane, t_plane, np.inf)
+    oc = o - centre
+    b = np.einsum("...k,...k->...", oc, d)
+    disc = b * b - (np.einsum("...k,...k->...", oc, oc) - radius ** 2)
+    t_ball = np.where(disc > 0, -b - np.sqrt(np.maximum(disc, 0)), np.inf)
+    ball_wins = t_ball < t_plane
+    # Pixels where every lattice ray sees the same surface (no silhouette inside the pixel).
+    on_ball = ball_wins.all(axis=2)
+    on_plane = (~ball_wins & np.isfinite(t_plane)).all(axis=2)
+    truth = np.minimum(t_ball, t_plane)
+    lo, hi = truth.min(axis=2), truth.max(axis=2)
+    for region in (on_ball, on_plane):
+        assert region.mean() > 0.05
+        assert np.all((depth[region] >= lo[region] - 2e-4) & (depth[region] <= hi[region] + 2e-4))
+    assert np.all(prim[on_plane] == 0.0)
+
+
+def direct_scene(integrator_bezier, occluder=True, texture=False, flip=False):
+    from test_integrators import bezier
+    bsdf = {"type": "diffuse"}
+    if texture:
+        bsdf["reflectance"] = {"type": "checkerboard",
+                               "to_uv": mi.ScalarTransform4f().scale([4, 4, 1])}
+    scene = {"type": "scene", "sensor": orthographic(),
+             "light": {"type": "point", "position": [0.5, 0.5, 3.0],
+                       "intensity": {"type": "rgb", "value": 10.0}},
+             "plane": bezier("plane", bsdf=bsdf, flip_normals=flip)}
+    if occluder:
+        scene["ball"] = {"type": "sphere", "center": [0.35, 0.35, 1.5], "radius": 0.35,
+                         "bsdf": {"type": "diffuse"}}
+    return scene
+
+
+@pytest.mark.parametrize("texture", [False, True])
+def test03_direct_light_matches_native(variant_llvm_ad_rgb, texture):
+    """Point light, diffuse Bézier plane, a sphere casting a shadow: with max_depth 2 the
+    image is deterministic given the camera rays, which the same seed makes identical, so
+    `exact_path` must match native `path` pixel for pixel (up to silhouette pixels)."""
+    scene = mi.load_dict(direct_scene(True, texture=texture))
+    kwargs = dict(spp=4, seed=3)
+    native = np.array(mi.render(scene, integrator=mi.load_dict(
+        {"type": "path", "max_depth": 2}), **kwargs))
+    exact = np.array(mi.render(scene, integrator=mi.load_dict(
+        {"type": "exact_path", "max_depth": 2}), **kwargs))
+    if not texture:  # the background and the sphere's shadow are black, the rest lit
+        dark = native[..., 0] < 0.05 * native[..., 0].max()
+        assert 0.4 < dark.mean() < 0.6, "the shadow of the sphere should be in the picture"
+    close = np.abs(exact - native) <= 1e-3 * np.abs(native).max() + 1e-5
+    assert close.mean() > 0.97, f"only {close.mean():.3f} of the pixels agree"
+
+
+@pytest.mark.parametrize("shape,max_error", [("ridge", 1e-4), ("valley", 0.02)])
+def test04_area_light_on_patch(variant_llvm_ad_rgb, shape, max_error):
+    """A Bézier patch emitter above a diffuse floor: the floor's brightness under `exact_path`
+    matches native `path` (the emitter sampled on its triangles, shadow rays tested against
+    the exact surface, which must not block its own light — the coarse valley's triangles lie
+    above its surface, so shadow rays towards them cross it)."""
+    from test_integrators import bezier
+    lamp = bezier(shape, flip_normals=True, max_error=max_error,
+                  to_world=mi.ScalarTransform4f().translate([0, 0, 1.5]).scale([0.5, 0.5, 0.5]),
+                  emitter={"type": "area", "radiance": {"type": "rgb", "value": 5.0}})
+    scene = mi.load_dict({
+        "type": "scene", "sensor": orthographic(),
+        "floor": {"type": "rectangle", "bsdf": {"type": "diffuse"}},
+        "lamp": lamp})
+    means = []
+    for kind in ("path", "exact_path"):
+        image = np.array(mi.render(scene, integrator=mi.load_dict(
+            {"type": kind, "max_depth": 3}), spp=64, seed=1))
+        means.append(image[..., 0].mean())
+    assert means[0] > 0.05
+    assert abs(means[1] - means[0]) < 0.02 * means[0], means
+
+
+def test05_flip_normals_one_sided_emitter(variant_llvm_ad_rgb):
+    """An area emitter emits on the side of its normal: seen from +z, a plane patch with
+    normal +z is bright, with flip_normals dark, exactly as in native `path`."""
+    from test_integrators import bezier
+    for flip in (False, True):
+        scene = mi.load_dict({
+            "type": "scene", "sensor": orthographic(),
+            "lamp": bezier("plane", flip_normals=flip,
+                           emitter={"type": "area", "radiance": {"type": "rgb", "value": 1.0}})})
+        values = [np.array(mi.render(scene, integrator=mi.load_dict({"type": k}), spp=1))
+                  [RES // 2, RES // 2, 0] for k in ("path", "exact_path")]
+        assert values[0] == pytest.approx(0.0 if flip else 1.0, abs=1e-6)
+        assert values[1] == pytest.approx(values[0], abs=1e-6)
+
+
+def test06_to_world_position(variant_llvm_ad_rgb):
+    """`exact_aov` positions of a transformed patch lie on the transformed closed-form surface."""
+    from test_integrators import GRAPHS, bezier, f
+    T = mi.ScalarTransform4f().translate([0.1, -0.2, 0.3]).rotate([0, 0, 1], 30).scale(
+        [0.8, 0.8, 1.6])
+    scene = {"type": "scene", "sensor": orthographic(), "g": bezier("saddle", to_world=T)}
+    image = aov_image(scene, "p:position,dd:depth")
+    p, depth = image[..., -4:-1].reshape(-1, 3), image[..., -1].reshape(-1)
+    valid = depth > 0
+    inverse = np.array(T.inverse().matrix, dtype=np.float64)
+    q = p[valid] @ inverse[:3, :3].T + inverse[:3, 3]
+    residual = q[:, 2] - f(GRAPHS["saddle"], q[:, 0], q[:, 1])
+    assert valid.mean() > 0.3
+    assert np.abs(residual).max() < 1e-4
+
+
+def test07_exact_aov_channels(variant_llvm_ad_rgb):
+    """Channel names follow Mitsuba's aov syntax; bad AOV strings are rejected."""
+    integrator = mi.load_dict({"type": "exact_aov", "aovs": "dd.y:depth,nn:sh_normal,uv:uv"})
+    assert list(integrator.aov_names()) == ["dd.y", "nn.X", "nn.Y", "nn.Z", "uv.U", "uv.V"]
+    with pytest.raises(Exception, match="invalid AOV"):
+        mi.load_dict({"type": "exact_aov", "aovs": "dd:curvature"})
