@@ -2,7 +2,8 @@
 
 Same process, same rays; Embree traces ``scene.ray_intersect_preliminary`` on the certified
 tessellation at ``max_error = 1e-4`` of the bounding-box diagonal. Times are medians over several
-runs after a warm-up run (kernel compilation excluded). Prints a table; not a test.
+runs after a warm-up run (kernel compilation excluded), exact and Embree runs alternating so that
+load from other jobs hits both alike. Prints a table; not a test.
 
     .venv/bin/python benchmarks/bench_intersect.py [--res 1024] [--runs 5]
 """
@@ -68,14 +69,18 @@ def incoherent_rays(lo, hi, count, seed=0):
     return ray
 
 
-def timed(fn, runs):
-    fn()                                               # warm-up: compiles the kernel
-    times = []
+def timed(fns, runs):
+    """Median seconds of each function. The runs alternate between the functions, so that on
+    a shared machine a burst of other work slows all of them alike (the ratio stays fair)."""
+    for fn in fns:
+        fn()                                           # warm-up: compiles the kernel
+    times = [[] for _ in fns]
     for _ in range(runs):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
+        for fn, ts in zip(fns, times):
+            start = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - start)
+    return [float(np.median(ts)) for ts in times]
 
 
 def bench(name, cp, ray, runs):
@@ -97,7 +102,7 @@ def bench(name, cp, ray, runs):
         return pi
 
     count = dr.width(ray)
-    t_exact, t_embree = timed(run_exact, runs), timed(run_embree, runs)
+    t_exact, t_embree = timed((run_exact, run_embree), runs)
     valid = run_exact()[0].numpy()
     hits = run_embree().is_valid().numpy()
     return dict(name=name, patches=len(cp), leaves=exact.leaf_count, triangles=faces,

@@ -14,14 +14,20 @@ the Morton order of their centres. One Dr.Jit kernel traces all rays:
   frame ``(n1, n2, d)``, give a 2D bicubic ``F(u, v)`` whose zero is the hit and whose third
   coordinate is ``t``. The projected control points' bounding rectangle culls the leaf when it
   cannot contain the ray (convex hull). Newton starts from the intersection with the leaf's two
-  corner triangles and runs a fixed number of damped steps; a root is accepted when ``|F|`` is
+  corner triangles and runs damped steps (a few on every lane, then per lane until the step is
+  below float32 rounding, at most :data:`NEWTON_STEPS`); a root is accepted when ``|F|`` is
   below a tolerance, its ``(u, v)`` lies in the leaf up to a margin (generous inside a patch,
   where the polynomial beyond a leaf's edge *is* its neighbour; tiny at the patch's own
   border, so a ray at a shared edge finds one side) and ``0 < t < t_best``;
 - uniqueness: an interval bound on ``det(F_u, F_v)`` over the leaf proves that the ray meets it
   at most once. Where it cannot (grazing rays, silhouettes, folds, poles), the leaf is split
   on the fly into four sub-rectangles (de Casteljau on the projected points), down to
-  :data:`MAX_SUB_DEPTH` levels, so the nearest of several roots is found.
+  :data:`MAX_SUB_DEPTH` levels, so the nearest of several roots is found. Children whose hull
+  misses the ray are dropped at the split; the others are pushed nearest on top.
+
+Performance notes (LLVM backend): min/max are compare-and-select (:func:`_fmin`), one
+instruction where ``dr.minimum`` is several; the buffers are Dr.Jit-owned copies so that 4-wide
+gathers become packet loads.
 
 :meth:`ExactIntersector.intersect` is pure (gathers only, no scatter), so it can become a
 native shape intersection. Geometry at a hit comes from
@@ -50,6 +56,10 @@ DEFAULT_LEAF_FLATNESS = 0.05
 DEFAULT_MAX_DEPTH = 10
 #: Newton steps per leaf (quadratic convergence from a start inside a flat leaf).
 NEWTON_STEPS = 6
+#: Steps that always run; later ones stop per lane once a step is below ``NEWTON_CONVERGED``
+#: (in sub-leaf parameter units, about one float32 ulp of 1).
+NEWTON_FIXED_STEPS = 3
+NEWTON_CONVERGED = 1e-7
 #: Deepest split of a leaf where the ray may meet it more than once (at most 8).
 MAX_SUB_DEPTH = 5
 #: Accepted overshoot of a root past a leaf edge inside the patch (leaf-local units).
@@ -238,6 +248,11 @@ class ExactIntersector:
 
     # ------------------------------------------------------------------ kernels
 
+    def prepare(self):
+        """Upload the buffers for the current variant now (else at the first trace)."""
+        self._variant_buffers()
+        return self
+
     def _variant_buffers(self):
         variant = mi.variant()
         if variant is None or variant.startswith("scalar"):
@@ -306,6 +321,7 @@ def _traverse(B, o, dn, n1, n2, inv_d, t_max, o_scale, active, any_hit, stats=No
     done = ~active
     n_iter = dr.zeros(T.UInt32, width)
     n_leaf = dr.zeros(T.UInt32, width)
+    n_sub = dr.zeros(T.UInt32, width)
 
     # While-while traversal: descend through inner nodes until every lane holds a leaf (or
     # is done), then run the costly leaf step with most lanes busy.
@@ -331,6 +347,7 @@ def _traverse(B, o, dn, n1, n2, inv_d, t_max, o_scale, active, any_hit, stats=No
         if ~done:
             if stats is not None:
                 n_leaf += 1
+                n_sub += dr.select(cur_sub != 0, T.UInt32(1), T.UInt32(0))
             t_best, hit, hit_u, hit_v, hit_patch, sp = _visit_leaf(
                 B, cur & LEAF_MASK, cur_sub, cur_t, o, dn, n1, n2, o_scale, t_best, hit,
                 hit_u, hit_v, hit_patch, stack, stack_sub, sp)
@@ -343,8 +360,20 @@ def _traverse(B, o, dn, n1, n2, inv_d, t_max, o_scale, active, any_hit, stats=No
             done |= hit
 
     if stats is not None:
-        stats["iterations"], stats["leaves"] = n_iter, n_leaf
+        stats["iterations"], stats["leaves"], stats["sub"] = n_iter, n_leaf, n_sub
     return hit, t_best, hit_u, hit_v, hit_patch
+
+
+def _fmin(a, b):
+    """``min(a, b)`` as compare and select: one ``vminps`` on x86, where ``dr.minimum``
+    (IEEE ``minimum``, NaN- and signed-zero-exact) costs several instructions. The kernel's
+    operands are never NaN."""
+    return dr.select(a < b, a, b)
+
+
+def _fmax(a, b):
+    """``max(a, b)``, see :func:`_fmin`."""
+    return dr.select(a > b, a, b)
 
 
 def _pack(T, ref, t):
@@ -371,12 +400,12 @@ def _visit_node(B, node, o, inv_d, t_best, stack, sp):
     t0x, t1x = (lo_x - o.x) * inv_d.x, (hi_x - o.x) * inv_d.x
     t0y, t1y = (lo_y - o.y) * inv_d.y, (hi_y - o.y) * inv_d.y
     t0z, t1z = (lo_z - o.z) * inv_d.z, (hi_z - o.z) * inv_d.z
-    near = dr.maximum(dr.maximum(dr.minimum(t0x, t1x), dr.minimum(t0y, t1y)),
-                      dr.maximum(dr.minimum(t0z, t1z), 0.0))
-    far = dr.minimum(dr.minimum(dr.maximum(t0x, t1x), dr.maximum(t0y, t1y)),
-                     dr.maximum(t0z, t1z))
+    near = _fmax(_fmax(_fmin(t0x, t1x), _fmin(t0y, t1y)),
+                      _fmax(_fmin(t0z, t1z), 0.0))
+    far = _fmin(_fmin(_fmax(t0x, t1x), _fmax(t0y, t1y)),
+                     _fmax(t0z, t1z))
     # Conservative: a rounding in the slab test must never drop a box the ray touches.
-    far = dr.minimum(far * (1.0 + 4.8e-7), t_best)
+    far = _fmin(far * (1.0 + 4.8e-7), t_best)
     keys, ids = [], []
     for c in range(4):
         h = (near[c] <= far[c]) & (refs[c] != EMPTY)
@@ -420,12 +449,12 @@ def _visit_leaf(B, leaf, sub, entry_t, o, dn, n1, n2, o_scale, t_best, hit, hit_
     # ---- Cull: the convex hull of the projected control points must contain the ray ----
     x_lo, x_hi, y_lo, y_hi, z_lo, z_hi = qx[0], qx[0], qy[0], qy[0], qz[0], qz[0]
     for m in range(1, 16):
-        x_lo, x_hi = dr.minimum(x_lo, qx[m]), dr.maximum(x_hi, qx[m])
-        y_lo, y_hi = dr.minimum(y_lo, qy[m]), dr.maximum(y_hi, qy[m])
-        z_lo, z_hi = dr.minimum(z_lo, qz[m]), dr.maximum(z_hi, qz[m])
+        x_lo, x_hi = _fmin(x_lo, qx[m]), _fmax(x_hi, qx[m])
+        y_lo, y_hi = _fmin(y_lo, qy[m]), _fmax(y_hi, qy[m])
+        z_lo, z_hi = _fmin(z_lo, qz[m]), _fmax(z_hi, qz[m])
     header = dr.gather(T.Array4f, B.leaf_header, leaf)
     u0, v0, size, diag = header.x, header.y, header.z, header.w
-    tol = RESIDUAL_RELATIVE * diag + RESIDUAL_ROUNDING * (o_scale + dr.maximum(
+    tol = RESIDUAL_RELATIVE * diag + RESIDUAL_ROUNDING * (o_scale + _fmax(
         dr.abs(z_lo), dr.abs(z_hi)))
     candidate = (x_lo <= tol) & (x_hi >= -tol) & (y_lo <= tol) & (y_hi >= -tol) & \
         (z_hi > 0.0) & (z_lo <= t_best)
@@ -439,7 +468,7 @@ def _visit_leaf(B, leaf, sub, entry_t, o, dn, n1, n2, o_scale, t_best, hit, hit_
 
     # ---- Undecided: split into four sub-rectangles ----
     split = candidate & ~unique & (depth < MAX_SUB_DEPTH) & (z_lo <= t_best)
-    sp = _push_children(T, split, leaf, sub, depth, dr.maximum(z_lo, entry_t), stack,
+    sp = _push_children(T, split, leaf, sub, depth, qx, qy, qz, tol, entry_t, t_best, stack,
                         stack_sub, sp)
     return t_best, hit | found, hit_u, hit_v, hit_patch, sp
 
@@ -468,18 +497,10 @@ def _solve(T, candidate, qx, qy, qz, tol, t_best, u0, v0, size, a_u, a_v, side):
     u, v = _triangle_start(qx[0], qy[0], qx[12], qy[12], qx[3], qy[3], qx[15], qy[15])
 
     # ---- Newton on F(u, v) = (<S - o, n1>, <S - o, n2>) ----
-    for _ in range(NEWTON_STEPS):
-        Fx, Fy, Fux, Fuy, Fvx, Fvy = _eval_2d(qx, qy, u, v)
-        det = Fux * Fvy - Fuy * Fvx
-        ok = dr.abs(det) > 0.0
-        inv = dr.select(ok, dr.rcp(det), 0.0)
-        du = (Fx * Fvy - Fy * Fvx) * inv
-        dv = (Fux * Fy - Fuy * Fx) * inv
-        # Damping: a step longer than the leaf is cut back, so a bad start cannot run away.
-        step = dr.maximum(dr.abs(du), dr.abs(dv))
-        damp = dr.select(step > 0.5, 0.5 / step, 1.0)
-        u = dr.clip(u - du * damp, -0.5, 1.5)
-        v = dr.clip(v - dv * damp, -0.5, 1.5)
+    # The first steps run on every lane; the rest only while some lane still moves.
+    for _ in range(NEWTON_FIXED_STEPS):
+        u, v, step = _newton_step(qx, qy, u, v)
+    u, v = _newton_finish(T, qx, qy, u, v, step)
 
     # ---- Accept: residual, parameter rectangle (with margins), t range ----
     Fx, Fy, t = _eval_final(qx, qy, qz, u, v)
@@ -489,28 +510,79 @@ def _solve(T, candidate, qx, qy, qz, tol, t_best, u0, v0, size, a_u, a_v, side):
     u_hi = dr.select((u0 + size) == 1.0, 1.0 + BORDER_MARGIN, a_u + side + margin)
     v_lo = dr.select(v0 == 0.0, -BORDER_MARGIN, a_v - margin)
     v_hi = dr.select((v0 + size) == 1.0, 1.0 + BORDER_MARGIN, a_v + side + margin)
-    u_lo = dr.maximum(u_lo, a_u - margin)
-    u_hi = dr.minimum(u_hi, a_u + side + margin)
-    v_lo = dr.maximum(v_lo, a_v - margin)
-    v_hi = dr.minimum(v_hi, a_v + side + margin)
+    u_lo = _fmax(u_lo, a_u - margin)
+    u_hi = _fmin(u_hi, a_u + side + margin)
+    v_lo = _fmax(v_lo, a_v - margin)
+    v_hi = _fmin(v_hi, a_v + side + margin)
     found = candidate & (dr.fma(Fx, Fx, Fy * Fy) <= tol * tol) & \
         (ul >= u_lo) & (ul <= u_hi) & (vl >= v_lo) & (vl <= v_hi) & (t > 0.0) & (t < t_best)
     return found, t, ul, vl, unique
 
 
 @dr.syntax
-def _push_children(T, split, leaf, sub, depth, key, stack, stack_sub, sp):
-    """Push the four sub-rectangles of ``sub`` where ``split`` (rare: a symbolic branch)."""
+def _push_children(T, split, leaf, sub, depth, qx, qy, qz, tol, entry_t, t_best, stack,
+                   stack_sub, sp):
+    """Push the four sub-rectangles of ``sub`` where ``split`` (rare: a symbolic branch).
+
+    The children are split off here (de Casteljau at the middle) only to cull those whose
+    hull misses the ray and to push the others nearest on top; a visit recomputes them from
+    the leaf. The cull uses twice the visit's tolerance, so it never drops a child that the
+    visit would keep.
+    """
     if split:
-        lead = MAX_SUB_DEPTH - 1 - depth
-        su0, sv0 = (sub >> 4) & 0xFF, (sub >> 12) & 0xFF
-        entry = _pack(T, leaf | LEAF_BIT | SUB_BIT, key)
-        for c in range(4):
-            stack[sp] = entry
-            stack_sub[sp] = (depth + 1) | ((su0 + (T.UInt32(c >> 1) << lead)) << 4) | \
-                ((sv0 + (T.UInt32(c & 1) << lead)) << 12)
-            sp += 1
+        sp = _push_split(T, leaf, sub, depth, qx, qy, qz, tol, entry_t, t_best, stack,
+                         stack_sub, sp)
     return sp
+
+
+def _push_split(T, leaf, sub, depth, qx, qy, qz, tol, entry_t, t_best, stack, stack_sub, sp):
+    lead = MAX_SUB_DEPTH - 1 - depth
+    su0, sv0 = (sub >> 4) & 0xFF, (sub >> 12) & 0xFF
+    halves = [_split_half(q) for q in (qx, qy, qz)]   # [coord][s][t] -> 16 points
+    wide = 2.0 * tol
+    keys, codes = [], []
+    for c in range(4):
+        cx, cy, cz = (halves[k][c >> 1][c & 1] for k in range(3))
+        x_lo, x_hi, y_lo, y_hi, z_lo, z_hi = cx[0], cx[0], cy[0], cy[0], cz[0], cz[0]
+        for m in range(1, 16):
+            x_lo, x_hi = _fmin(x_lo, cx[m]), _fmax(x_hi, cx[m])
+            y_lo, y_hi = _fmin(y_lo, cy[m]), _fmax(y_hi, cy[m])
+            z_lo, z_hi = _fmin(z_lo, cz[m]), _fmax(z_hi, cz[m])
+        keep = (x_lo <= wide) & (x_hi >= -wide) & (y_lo <= wide) & (y_hi >= -wide) & \
+            (z_hi > -wide) & (z_lo <= t_best + wide)
+        keys.append(dr.select(keep, _fmax(z_lo - wide, entry_t), dr.inf))
+        codes.append((depth + 1) | ((su0 + (T.UInt32(c >> 1) << lead)) << 4) |
+                     ((sv0 + (T.UInt32(c & 1) << lead)) << 12))
+    for a, b in ((0, 1), (2, 3), (0, 2), (1, 3), (1, 2)):
+        swap = keys[b] < keys[a]
+        keys[a], keys[b] = dr.select(swap, keys[b], keys[a]), dr.select(swap, keys[a], keys[b])
+        codes[a], codes[b] = (dr.select(swap, codes[b], codes[a]),
+                              dr.select(swap, codes[a], codes[b]))
+    ref = T.UInt32(leaf | LEAF_BIT | SUB_BIT)
+    for c in (3, 2, 1, 0):
+        stack[sp] = _pack(T, ref, keys[c])
+        stack_sub[sp] = codes[c]
+        sp = sp + dr.select(keys[c] < dr.inf, T.UInt32(1), T.UInt32(0))
+    return sp
+
+
+def _split_half(q):
+    """De Casteljau split of a 4×4 net at ``u = v = 1/2``: ``[s][t]`` the child over the
+    ``s``-th half in ``u`` and the ``t``-th half in ``v``."""
+    def mid(c0, c1, c2, c3):
+        a0, a1, a2 = 0.5 * (c0 + c1), 0.5 * (c1 + c2), 0.5 * (c2 + c3)
+        b0, b1 = 0.5 * (a0 + a1), 0.5 * (a1 + a2)
+        m = 0.5 * (b0 + b1)
+        return (c0, a0, b0, m), (m, b1, a2, c3)
+    rows = [mid(*q[4 * i:4 * i + 4]) for i in range(4)]           # rows[i][t]: along v
+    out = [[[None] * 16 for _ in range(2)] for _ in range(2)]
+    for t in range(2):
+        for j in range(4):
+            halves = mid(*(rows[i][t][j] for i in range(4)))          # along u
+            for s in range(2):
+                for i in range(4):
+                    out[s][t][4 * i + j] = halves[s][i]
+    return out
 
 
 def _sub_rect(sub, T):
@@ -559,6 +631,34 @@ def _restrict_curve(c0, c1, c2, c3, a, b):
     return lerp(aa0, aa1, a), lerp(aa0, aa1, b), lerp(bb0, bb1, a), lerp(bb0, bb1, b)
 
 
+def _newton_step(qx, qy, u, v):
+    """One damped Newton step on ``F``; returns ``(u, v, |step|)``."""
+    Fx, Fy, Fux, Fuy, Fvx, Fvy = _eval_2d(qx, qy, u, v)
+    det = Fux * Fvy - Fuy * Fvx
+    ok = dr.abs(det) > 0.0
+    inv = dr.select(ok, dr.rcp(det), 0.0)
+    du = (Fx * Fvy - Fy * Fvx) * inv
+    dv = (Fux * Fy - Fuy * Fx) * inv
+    # Damping: a step longer than the leaf is cut back, so a bad start cannot run away.
+    step = _fmax(dr.abs(du), dr.abs(dv))
+    damp = dr.select(step > 0.5, 0.5 / step, 1.0)
+    u = _fmin(_fmax(u - du * damp, -0.5), 1.5)
+    v = _fmin(_fmax(v - dv * damp, -0.5), 1.5)
+    return u, v, step * damp
+
+
+@dr.syntax
+def _newton_finish(T, qx, qy, u, v, step):
+    """The remaining steps up to :data:`NEWTON_STEPS`, per lane until its step is below
+    :data:`NEWTON_CONVERGED` (further steps would move ``(u, v)`` by rounding only)."""
+    i = T.UInt32(NEWTON_FIXED_STEPS)
+    while dr.hint((i < NEWTON_STEPS) & (step > NEWTON_CONVERGED), max_iterations=-1,
+                  label="bezier_newton"):
+        u, v, step = _newton_step(qx, qy, u, v)
+        i += 1
+    return u, v
+
+
 def _unique_root(qx, qy):
     """Whether ``F`` is one-to-one on the (sub-)leaf, so the ray meets it at most once.
 
@@ -571,8 +671,8 @@ def _unique_root(qx, qy):
         ys = [qy[b] - qy[a] for a, b in pairs]
         x_lo, x_hi, y_lo, y_hi = xs[0], xs[0], ys[0], ys[0]
         for x, y in zip(xs[1:], ys[1:]):
-            x_lo, x_hi = dr.minimum(x_lo, x), dr.maximum(x_hi, x)
-            y_lo, y_hi = dr.minimum(y_lo, y), dr.maximum(y_hi, y)
+            x_lo, x_hi = _fmin(x_lo, x), _fmax(x_hi, x)
+            y_lo, y_hi = _fmin(y_lo, y), _fmax(y_hi, y)
         return x_lo, x_hi, y_lo, y_hi
 
     ux0, ux1, uy0, uy1 = box([(4 * i + j, 4 * i + 4 + j) for i in range(3) for j in range(4)])
@@ -580,8 +680,8 @@ def _unique_root(qx, qy):
 
     def mul(a0, a1, b0, b1):
         p = (a0 * b0, a0 * b1, a1 * b0, a1 * b1)
-        return (dr.minimum(dr.minimum(p[0], p[1]), dr.minimum(p[2], p[3])),
-                dr.maximum(dr.maximum(p[0], p[1]), dr.maximum(p[2], p[3])))
+        return (_fmin(_fmin(p[0], p[1]), _fmin(p[2], p[3])),
+                _fmax(_fmax(p[0], p[1]), _fmax(p[2], p[3])))
 
     p0, p1 = mul(ux0, ux1, vy0, vy1)          # F_u.x * F_v.y
     m0, m1 = mul(uy0, uy1, vx0, vx1)          # F_u.y * F_v.x
@@ -615,7 +715,7 @@ def _triangle_start(ax, ay, bx, by, cx, cy, dx, dy):
     v = dr.select(use_first, v1, dr.select(ok2, v2, 0.5))
     u = dr.select(dr.isfinite(u), u, 0.5)
     v = dr.select(dr.isfinite(v), v, 0.5)
-    return dr.clip(u, 0.0, 1.0), dr.clip(v, 0.0, 1.0)
+    return _fmin(_fmax(u, 0.0), 1.0), _fmin(_fmax(v, 0.0), 1.0)
 
 
 def _eval_2d(qx, qy, u, v):
@@ -792,12 +892,21 @@ class _Buffers:
 
     def __init__(self, arrays):
         T = self.types = _Types()
-        self.node_box = T.Float(arrays["node_box"])
-        self.node_ref = T.UInt32(arrays["node_ref"])
-        self.leaf_cp = T.Float(arrays["leaf_cp"])
-        self.leaf_header = T.Float(arrays["leaf_header"])
-        self.leaf_patch = T.UInt32(arrays["leaf_patch"])
-        self.patch_cp = mi.Float(arrays["patch_cp"])
-        self.patch_scale = mi.Float(arrays["patch_scale"])
+        self.node_box = _owned(T.Float, arrays["node_box"], T)
+        self.node_ref = _owned(T.UInt32, arrays["node_ref"], T)
+        self.leaf_cp = _owned(T.Float, arrays["leaf_cp"], T)
+        self.leaf_header = _owned(T.Float, arrays["leaf_header"], T)
+        self.leaf_patch = _owned(T.UInt32, arrays["leaf_patch"], T)
+        self.patch_cp = mi.Float(_owned(T.Float, arrays["patch_cp"], T))
+        self.patch_scale = mi.Float(_owned(T.Float, arrays["patch_scale"], T))
         self.root = int(arrays["root"])
         self.stack_size = int(arrays["stack_size"])
+
+
+def _owned(Type, array, T):
+    """``array`` as a Dr.Jit array of ``Type``.
+
+    (Copying it into memory Dr.Jit allocated itself, which makes its gathers packet loads,
+    measured no faster and needs a scatter, which is not allowed when the buffers are first
+    uploaded inside a symbolic loop, e.g. an integrator's.)"""
+    return Type(array)

@@ -15,6 +15,7 @@ import mitsuba as mi
 
 from . import _llvm
 from .bpt import BptError, load_bpt, parse_bpt
+from .intersect import ExactIntersector
 from .tessellation import default_max_error, tessellate
 
 #: Properties the plugin reads itself; Mitsuba's ``Mesh`` base reads the rest of the shape's.
@@ -95,6 +96,9 @@ class BezierShapeBase:
         self.tessellation = mesh
         #: ``(F,)`` int32: the patch of each triangle.
         self.face_patch_index = mesh.face_patch_index
+        # Built now (tens of milliseconds), not at the first ray: the build evaluates arrays,
+        # which is not allowed once a symbolic loop (e.g. an integrator's) is being traced.
+        self._exact = ExactIntersector(world)
 
     # ---- Input ----
 
@@ -130,10 +134,7 @@ class BezierShapeBase:
     # ---- Exact backend (for Python callers and the exact integrators) ----
 
     def exact_intersector(self):
-        """The :class:`~mi_bezier.intersect.ExactIntersector` of the patches, built once."""
-        if getattr(self, "_exact", None) is None:
-            from .intersect import ExactIntersector
-            self._exact = ExactIntersector(self.control_points_world)
+        """The :class:`~mi_bezier.intersect.ExactIntersector` of the patches."""
         return self._exact
 
     def ray_intersect_preliminary(self, ray, prim_index=0, active=True):

@@ -174,3 +174,23 @@ def test07_exact_aov_channels(variant_llvm_ad_rgb):
     assert list(integrator.aov_names()) == ["dd.y", "nn.X", "nn.Y", "nn.Z", "uv.U", "uv.V"]
     with pytest.raises(Exception, match="invalid AOV"):
         mi.load_dict({"type": "exact_aov", "aovs": "dd:curvature"})
+
+
+def test08_first_trace_inside_a_symbolic_loop(variant_llvm_ad_rgb):
+    """A shape whose exact buffers are first needed inside a symbolic loop (as in a user's own
+    integrator) works: the upload has no side effects that the loop would reject."""
+    from test_integrators import bezier
+    shape = mi.load_dict(bezier("plane"))
+    ray = mi.Ray3f(mi.Point3f(0.2, 0.1, 2.0), mi.Vector3f(0, 0, -1))
+
+    @dr.syntax
+    def trace(shape, ray):
+        t = mi.Float(0.0)
+        i = mi.UInt32(0)
+        while i < 2:
+            t += shape.ray_intersect(ray).t
+            i += 1
+        return t
+
+    expected = 2.0 - (0.3 * 0.2 - 0.2 * 0.1 + 0.1)   # plane z = 0.3 x - 0.2 y + 0.1
+    assert trace(shape, ray)[0] == pytest.approx(2 * expected, abs=1e-5)

@@ -51,7 +51,7 @@ class ExactGeometry:
         self.emitter_offset = EMITTER_OFFSET_FACTOR * max(
             [s.tessellation.max_error for s in self.beziers], default=0.0)
         for shape in self.beziers:
-            shape.exact_intersector()  # build before any kernel is traced
+            shape.exact_intersector().prepare()  # build and upload before any tracing
 
     def ray_intersect(self, ray, active=True):
         """Nearest surface interaction along ``ray`` (``mi.SurfaceInteraction3f``)."""
