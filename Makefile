@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: env render test bench models clean
+.PHONY: env render test bench gallery references clean
 
 env: $(STAMP)
 
@@ -24,6 +24,10 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_build.py
+	$(PY) benchmarks/bench_intersect.py
+
+gallery: $(STAMP)
+	$(PY) tools/gallery.py
 
 clean:
 	rm -rf $(VENV) tests/_output

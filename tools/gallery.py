@@ -45,6 +45,7 @@ def render_scene(name, quick):
     start = time.perf_counter()
     image = mi.render(scene, spp=spp)
     dr.eval(image)
+    dr.sync_thread()
     seconds = time.perf_counter() - start
     mi.util.write_bitmap(str(OUT / f"{name}.png"), image)
     return (name, f"scenes/{filename}", f"{width}×{height}", spp, "path (mesh backend)",
@@ -88,6 +89,7 @@ def render_closeup(quick):
         image = mi.render(scene, integrator=mi.load_dict({"type": integrator, "max_depth": 8}),
                           spp=spp, seed=seed)
         dr.eval(image)
+        dr.sync_thread()
         rows.append((label, integrator, f"{time.perf_counter() - start:.1f}"))
         panels[label] = np.array(image)[..., :3]
     exact = panels["exact"]
