@@ -29,5 +29,8 @@ bench: $(STAMP)
 gallery: $(STAMP)
 	$(PY) tools/gallery.py
 
+references: $(STAMP)
+	$(PY) tests/make_references.py
+
 clean:
 	rm -rf $(VENV) tests/_output

@@ -30,15 +30,19 @@ class ExactGeometry:
         scene: the ``mi.Scene`` to render.
     """
 
-    _cache = {}
+    #: The geometries of the most recently rendered scenes (``mi.Scene`` takes no weak
+    #: references, so the cache is bounded instead: it keeps these scenes alive).
+    _recent = []
+    CACHE_SIZE = 2
 
     @classmethod
     def of(cls, scene) -> "ExactGeometry":
-        """The (cached) exact geometry of ``scene``."""
-        key = id(scene)
-        entry = cls._cache.get(key)
-        if entry is None or entry.scene is not scene:
-            entry = cls._cache[key] = cls(scene)
+        """The exact geometry of ``scene``, cached for the last :data:`CACHE_SIZE` scenes."""
+        for entry in cls._recent:
+            if entry.scene is scene:
+                return entry
+        entry = cls(scene)
+        cls._recent = [entry] + cls._recent[:cls.CACHE_SIZE - 1]
         return entry
 
     def __init__(self, scene):
