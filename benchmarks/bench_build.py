@@ -1,6 +1,6 @@
 """Build and render cost of the mesh backend (a script that prints a table, not a test).
 
-For the Newell teapot and a procedural 10,000-patch terrain: subdivision + tessellation time and
+For the Newell teapot and two procedural 10,000-patch models (a terrain, a grid of tori): subdivision + tessellation time and
 triangle count at the default ``max_error`` and at 10x smaller, and the render time of a fixed
 scene with the ``bezier`` shape against the same triangles loaded as a plain Mitsuba mesh.
 Times are medians of several runs after a warm-up run (Dr.Jit's kernel cache warm).
@@ -96,6 +96,7 @@ def main():
     else:
         print(f"(teapot not found at {args.teapot}; skipped)")
     cases.append(("terrain-10k", models.terrain(n=100)))
+    cases.append(("tori-10k", models.grid_of(models.torus(), 625)))
 
     build, render = [], []
     for name, cp in cases:
