@@ -71,6 +71,9 @@ def check_loaded(variant: str | None) -> None:
         return
     import drjit as dr
 
+    if not dr.has_backend(dr.JitBackend.LLVM):
+        raise RuntimeError("mi_bezier: Dr.Jit found no usable libLLVM for variant %r. %s"
+                           % (variant, INSTALL_HINT))
     version = dr.detail.llvm_version()
     if version and version[0] < MIN_LLVM_MAJOR:
         raise RuntimeError(

@@ -241,7 +241,8 @@ def register(variant=None) -> None:
     """Register the ``bezier`` plugin in the current variant (nothing if none is set)."""
     if mi.variant() is None:
         return
-    _llvm.check_loaded(mi.variant())
+    # No LLVM check here: Mitsuba swallows exceptions of variant callbacks. The shape's
+    # constructor checks, so loading a scene reports an unusable LLVM clearly.
     cls = shape_class()
     mi.register_shape("bezier", lambda props: cls(props))
     from . import integrators
