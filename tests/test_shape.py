@@ -98,3 +98,27 @@ def test05_id_and_nested_objects(variant_llvm_ad_rgb):
     assert shape.id() == "lamp" and shape.is_emitter()
     assert "diffuse" in str(shape.bsdf()).lower()
     assert "BezierShape" in str(shape)
+
+
+def test10_interior_medium_volpath(variant_llvm_ad_rgb):
+    """A closed Bézier model with an interior medium and a null BSDF renders under volpath:
+    the medium absorbs, so the object darkens a constant background."""
+    import numpy as np
+    from mi_bezier import models
+    cp = models.torus()
+    sensor = {"type": "orthographic",
+              "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 5], target=[0, 0, 0],
+                                                         up=[0, 1, 0])
+              @ mi.ScalarTransform4f().scale([1.5, 1.5, 1]),
+              "film": {"type": "hdrfilm", "width": 24, "height": 24}}
+    scene = mi.load_dict({
+        "type": "scene", "integrator": {"type": "volpath"}, "sensor": sensor,
+        "sky": {"type": "constant"},
+        "torus": {"type": "bezier", "bsdf": {"type": "null"},
+                  "control_points": mi.TensorXf(cp.astype(np.float32).ravel(), shape=cp.shape),
+                  "interior": {"type": "homogeneous", "sigma_t": 4.0, "albedo": 0.0}}})
+    image = np.array(mi.render(scene, spp=8))[..., 0]
+    assert image[0, 0] == pytest.approx(1.0, abs=1e-3)          # background, outside the torus
+    ring = image[12, 12 + 8]                                     # through the tube (x = 1)
+    assert ring < 0.2                                            # exp(-4 * 0.7) = 0.06
+    assert image[12, 12] == pytest.approx(1.0, abs=1e-3)        # the hole in the middle
