@@ -13,17 +13,7 @@ PATCH_COUNTS = {"vase": 64, "bowl": 48, "bottle": 40, "torus": 16, "terrain": 64
 
 # ---- Reference evaluation (independent of the code under test) ----
 
-def bernstein(t):
-    """Cubic Bernstein basis, ``(M,) -> (M, 4)``."""
-    t = np.asarray(t, dtype=np.float64)
-    s = 1.0 - t
-    return np.stack([s**3, 3 * t * s**2, 3 * t**2 * s, t**3], axis=-1)
-
-
-def bernstein_derivative(t):
-    t = np.asarray(t, dtype=np.float64)
-    s = 1.0 - t
-    return np.stack([-3 * s**2, 3 * s**2 - 6 * t * s, 6 * t * s - 3 * t**2, 3 * t**2], axis=-1)
+from reference import bernstein, bernstein_derivative  # noqa: E402  (float64, independent)
 
 
 def evaluate(P, u, v):

@@ -22,22 +22,8 @@ needs_teapot = pytest.mark.skipif(not TEAPOT.is_file(), reason=f"no teapot at {T
 F32_SLACK = 1e-6
 
 
-# ---- Reference evaluation (float64, independent of mi_bezier) ----
-
-def basis(t, derivative=False):
-    """``(K, 4)`` cubic Bernstein basis (or its derivative) at parameters ``t``."""
-    t = np.asarray(t, dtype=np.float64)[:, None]
-    s = 1.0 - t
-    if derivative:
-        return np.concatenate([-3 * s * s, 3 * s * (s - 2 * t), 3 * t * (2 * s - t), 3 * t * t], 1)
-    return np.concatenate([s ** 3, 3 * t * s * s, 3 * t * t * s, t ** 3], 1)
-
-
-def surface(P, u, v):
-    """``S``, ``S_u``, ``S_v`` of patches ``P`` ``(K, 4, 4, 3)`` at ``(u[k], v[k])``."""
-    Bu, Bv, dBu, dBv = basis(u), basis(v), basis(u, True), basis(v, True)
-    ev = lambda a, b: np.einsum("ki,kj,kijc->kc", a, b, P)  # noqa: E731
-    return ev(Bu, Bv), ev(dBu, Bv), ev(Bu, dBv)
+# The float64 reference evaluation (independent of mi_bezier) lives in tests/reference.py.
+from reference import evaluate as surface  # noqa: E402
 
 
 def diagonal(cp):
