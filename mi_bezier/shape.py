@@ -14,6 +14,7 @@ import numpy as np
 import mitsuba as mi
 
 from . import _llvm
+from . import patch as patch_math
 from .bpt import BptError, load_bpt, parse_bpt
 from .intersect import ExactIntersector
 from .tessellation import default_max_error, tessellate
@@ -58,6 +59,10 @@ class BezierShapeBase:
        - |bool|
        - Negate the normals ``normalize(∂S/∂u × ∂S/∂v)``. (Default: false)
 
+    ``mi.traverse`` exposes ``control_points`` (object space, ``(N, 4, 4, 3)``) as a
+    differentiable parameter: updating it moves the vertices to the new surface at their
+    ``(u, v)`` (the triangle topology stays) and rebuilds the exact backend.
+
     Exactly one of ``filename``, ``bpt`` and ``control_points`` gives the patches. Like any
     Mitsuba shape it takes a nested ``bsdf``, an area ``emitter`` and ``interior`` /
     ``exterior`` media. Texture coordinates are each patch's own ``(u, v)``.
@@ -86,6 +91,8 @@ class BezierShapeBase:
 
         mi.Mesh.__init__(self, props.id() or "bezier", mesh.positions.shape[0], mesh.faces.shape[0],
                          props, True, True)
+        # The differentiable scene parameter: object-space control points, (N, 4, 4, 3).
+        self._control_points_param = _tensor(control_points)
         fill_mesh_buffers(self, mesh)
 
         #: ``(N, 4, 4, 3)`` float64 control points in object space, as given.
@@ -99,6 +106,8 @@ class BezierShapeBase:
         # Built now (tens of milliseconds), not at the first ray: the build evaluates arrays,
         # which is not allowed once a symbolic loop (e.g. an integrator's) is being traced.
         self._exact = ExactIntersector(world)
+        self._to_world = matrix
+        self._weld = None  # computed at the first control-point update
 
     # ---- Input ----
 
@@ -165,12 +174,81 @@ class BezierShapeBase:
         """Whether each ray hits the patches before ``ray.maxt`` (exact; stops at any hit)."""
         return self.exact_intersector().test(ray, active)
 
+    # ---- Differentiable control points ----
+
+    def traverse(self, callback):
+        mi.Mesh.traverse(self, callback)
+        callback.put("control_points", self._control_points_param,
+                     mi.ParamFlags.Differentiable | mi.ParamFlags.Discontinuous)
+
+    def parameters_changed(self, keys=[]):
+        """After ``params['...control_points'] = ...; params.update()``: move the vertices.
+
+        Vertex positions and normals are re-evaluated on the new patches at the vertices' own
+        ``(patch, u, v)`` — differentiably, so gradients flow from any integrator to the
+        control points — and the exact intersector is rebuilt. The triangle topology stays
+        that of the first tessellation: after large changes its ``max_error`` guarantee no
+        longer holds (load the shape again for a new certified mesh).
+        """
+        if "control_points" in keys:
+            self._update_vertices()
+        mi.Mesh.parameters_changed(self, keys)
+
+    def _update_vertices(self):
+        value = self._control_points_param
+        if dr.width(value) != self.control_points.size:
+            raise ValueError(f"{self._where}: control_points must keep the shape "
+                             f"{self.control_points.shape}")
+        detached = validate_control_points(np.array(dr.detach(value)), self._where)
+        M = self._to_world
+        world = detached @ M[:3, :3].T + M[:3, 3]
+        if self._weld is None:
+            self._weld = _weld_sources(self.tessellation.positions)
+        positions, normals = _surface_at_vertices(value, M, self.tessellation, self._weld)
+        params = mi.traverse(self)
+        params["vertex_positions"] = dr.ravel(positions)
+        params["vertex_normals"] = dr.ravel(normals)
+        params.update()
+        self.control_points, self.control_points_world = detached, world
+        self._exact = ExactIntersector(world)
+
     # ---- Mitsuba object protocol ----
 
     def to_string(self):
         return (f"BezierShape[patches={self.control_points.shape[0]}, "
                 f"triangles={self.tessellation.faces.shape[0]}, "
                 f"max_error={self.tessellation.max_error:.3g}]")
+
+
+def _tensor(control_points):
+    """Control points as the variant's ``mi.TensorXf`` of shape ``(N, 4, 4, 3)``."""
+    return mi.TensorXf(control_points.astype(np.float32).reshape(-1), shape=control_points.shape)
+
+
+def _weld_sources(positions):
+    """For each vertex, the first vertex with the same position (seams, poles): updated
+    positions are copied from it, so vertices that coincide keep coinciding exactly."""
+    _, first, inverse = np.unique(positions, axis=0, return_index=True, return_inverse=True)
+    return first[inverse.reshape(-1)].astype(np.uint32)
+
+
+def _surface_at_vertices(control_points, to_world, tessellation, weld):
+    """World-space positions and normals (Dr.Jit, differentiable in ``control_points``, an
+    ``mi.TensorXf``) of the tessellation's vertices, evaluated at their ``(patch, u, v)``."""
+    flat = control_points.array
+    patch = mi.UInt32(tessellation.vertex_patch_index.astype(np.uint32))
+    u = mi.Float(tessellation.texcoords[:, 0])
+    v = mi.Float(tessellation.texcoords[:, 1])
+    P = []
+    for k in range(16):
+        p = [dr.gather(mi.Float, flat, patch * 48 + 3 * k + c) for c in range(3)]
+        P.append(mi.Point3f(*(sum(float(to_world[r, c]) * p[c] for c in range(3))
+                              + float(to_world[r, 3]) for r in range(3))))
+    S, S_u, S_v = patch_math.evaluate(P, u, v)
+    extent = tessellation.positions.max(0) - tessellation.positions.min(0)
+    n = patch_math.normal(P, u, v, S_u, S_v, scale=float(np.linalg.norm(extent)))
+    index = mi.UInt32(weld)
+    return dr.gather(mi.Point3f, S, index), dr.gather(mi.Normal3f, mi.Normal3f(n), index)
 
 
 def fill_mesh_buffers(mesh, tessellation) -> None:

@@ -122,3 +122,67 @@ def test10_interior_medium_volpath(variant_llvm_ad_rgb):
     ring = image[12, 12 + 8]                                     # through the tube (x = 1)
     assert ring < 0.2                                            # exp(-4 * 0.7) = 0.06
     assert image[12, 12] == pytest.approx(1.0, abs=1e-3)        # the hole in the middle
+
+
+def test11_control_points_gradient(variant_llvm_ad_rgb):
+    """`control_points` is a differentiable scene parameter: the derivative of a `prb` render
+    with respect to lifting the patch towards a point light matches finite differences."""
+    import drjit as dr
+    import numpy as np
+    scene = mi.load_dict({
+        "type": "scene", "integrator": {"type": "prb"},
+        "sensor": {"type": "orthographic",
+                   "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 5], target=[0, 0, 0],
+                                                              up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 16, "height": 16}},
+        "light": {"type": "point", "position": [0, 0, 2], "intensity": {"type": "rgb",
+                                                                         "value": 10.0}},
+        "plane": {"type": "bezier", "bpt": "1 1 1 -1 -1 0 -1 1 0 1 -1 0 1 1 0",
+                  "bsdf": {"type": "diffuse"}}})
+    params = mi.traverse(scene)
+    key = "plane.control_points"
+    cp0 = np.array(params[key])
+    lift = np.zeros_like(cp0)
+    lift[..., 2] = 1.0
+
+    def mean_at(dz):
+        params[key] = mi.TensorXf((cp0 + dz * lift).astype(np.float32))
+        params.update()
+        return float(np.mean(np.array(mi.render(scene, params, spp=4, seed=0))))
+
+    finite_difference = (mean_at(0.01) - mean_at(-0.01)) / 0.02
+    x = mi.Float(0.0)
+    dr.enable_grad(x)
+    params[key] = mi.TensorXf(mi.Float(cp0.ravel()) + mi.Float(lift.ravel()) * x,
+                              shape=cp0.shape)
+    params.update()
+    image = mi.render(scene, params, spp=4, seed=0)
+    dr.forward(x)
+    gradient = float(np.mean(np.array(dr.grad(image))))
+    assert abs(finite_difference) > 0.05
+    assert gradient == pytest.approx(finite_difference, rel=0.02)
+
+
+def test12_control_points_update_moves_both_backends(variant_llvm_ad_rgb):
+    """After an update the vertices lie on the new surface, seams stay welded exactly, and
+    the exact intersection follows."""
+    import numpy as np
+    from pathlib import Path
+    teapot = Path(__file__).resolve().parents[2] / "shared" / "data" / "teapot.bpt"
+    if not teapot.is_file():
+        pytest.skip("teapot.bpt not found")
+    shape = mi.load_dict({"type": "bezier", "filename": str(teapot)})
+    before = np.array(mi.traverse(shape)["vertex_positions"]).reshape(-1, 3)
+    params = mi.traverse(shape)
+    cp = np.array(params["control_points"])
+    params["control_points"] = mi.TensorXf((cp + [0.0, 0.0, 0.5]).astype(np.float32))
+    params.update()
+    after = np.array(mi.traverse(shape)["vertex_positions"]).reshape(-1, 3)
+    assert np.abs(after - before - [0.0, 0.0, 0.5]).max() < 1e-5
+    # Vertices that coincided (seams, poles) still coincide bit for bit.
+    _, inverse = np.unique(before, axis=0, return_inverse=True)
+    _, first = np.unique(inverse.reshape(-1), return_index=True)
+    assert np.array_equal(after, after[first[inverse.reshape(-1)]])
+    ray = mi.Ray3f(mi.Point3f(0.1, -10.0, 1.0), mi.Vector3f(0, 1, 0))
+    assert shape.ray_intersect(ray).p.z[0] == pytest.approx(1.0, abs=1e-4)
+    assert shape.control_points_world[..., 2].min() == pytest.approx(0.5)
