@@ -13,21 +13,30 @@ the Morton order of their centres. One Dr.Jit kernel traces all rays:
   origin enters through the offsets). The leaf's 16 control points, projected onto the ray
   frame ``(n1, n2, d)``, give a 2D bicubic ``F(u, v)`` whose zero is the hit and whose third
   coordinate is ``t``. The projected control points' bounding rectangle culls the leaf when it
-  cannot contain the ray (convex hull). Newton starts from the intersection with the leaf's two
-  corner triangles and runs damped steps (a few on every lane, then per lane until the step is
-  below float32 rounding, at most :data:`NEWTON_STEPS`); a root is accepted when ``|F|`` is
-  below a tolerance, its ``(u, v)`` lies in the leaf up to a margin (generous inside a patch,
-  where the polynomial beyond a leaf's edge *is* its neighbour; tiny at the patch's own
-  border, so a ray at a shared edge finds one side) and ``0 < t < t_best``;
+  cannot contain the ray (convex hull), and so do two slabs normal to the leaf's own mean
+  ``u`` and ``v`` directions (:func:`_separated`: the rectangle is loose for a leaf seen
+  edge-on, and those near-silhouette misses were most of the splits below). Newton starts
+  from the intersection with the leaf's two corner triangles and runs damped steps (a few on
+  every lane, then per lane until the step is below float32 rounding, at most
+  :data:`NEWTON_STEPS`); a root is accepted when ``|F|`` is below a tolerance, its
+  ``(u, v)`` lies in the leaf up to a margin (generous inside a patch, where the polynomial
+  beyond a leaf's edge *is* its neighbour; tiny at the patch's own border, so a ray at a
+  shared edge finds one side) and ``0 < t < t_best``;
 - uniqueness: an interval bound on ``det(F_u, F_v)`` over the leaf proves that the ray meets it
-  at most once. Where it cannot (grazing rays, silhouettes, folds, poles), the leaf is split
+  at most once; at a pole (an edge collapsed to a point) the collapsed edge's factor is taken
+  out of the derivative across it first (:func:`_unique_root_pole`), as that test could never
+  succeed there. Where it cannot (grazing rays, silhouettes, folds), the leaf is split
   on the fly into four sub-rectangles (de Casteljau on the projected points), down to
   :data:`MAX_SUB_DEPTH` levels, so the nearest of several roots is found. Children whose hull
-  misses the ray are dropped at the split; the others are pushed nearest on top.
+  misses the ray are dropped at the split; the others are pushed nearest on top. After a leaf
+  step, stack entries that its hit culled are dropped in a tight loop
+  (:func:`_skip_culled`), not one descent iteration each.
 
 Performance notes (LLVM backend): min/max are compare-and-select (:func:`_fmin`), one
-instruction where ``dr.minimum`` is several; the buffers are Dr.Jit-owned copies so that 4-wide
-gathers become packet loads.
+instruction where ``dr.minimum`` is several. The 4-wide gathers (``dr.gather(Array4f, ...)``)
+compile to four hardware gathers each: Dr.Jit emits packet loads only from a 64-byte aligned
+source, and ``Type(numpy_array)`` maps numpy's memory as it is; 64-byte aligned buffers
+(packet loads plus transposes) measured 3-5 % slower.
 
 :meth:`ExactIntersector.intersect` is pure (gathers only, no scatter), so it can become a
 native shape intersection. Geometry at a hit comes from
@@ -50,7 +59,9 @@ from .subdivision import UV_SCALE, flatness, subdivide
 
 #: A leaf is accepted when its control points lie within this fraction of its bounding-box
 #: diagonal of its corners' bilinear patch (about 20° of bending): Newton converges from the
-#: two-triangle start, and a ray hits such a leaf at most once unless it grazes it.
+#: two-triangle start, and a ray hits such a leaf at most once unless it grazes it. (0.1 is
+#: 5-10 % faster but its residual tolerance, relative to the leaf size, accepted false
+#: nearer roots on grazing rays: keep 0.05.)
 DEFAULT_LEAF_FLATNESS = 0.05
 #: Deepest subdivision level of the leaves.
 DEFAULT_MAX_DEPTH = 10
@@ -351,6 +362,7 @@ def _traverse(B, o, dn, n1, n2, inv_d, t_max, o_scale, active, any_hit, stats=No
             t_best, hit, hit_u, hit_v, hit_patch, sp = _visit_leaf(
                 B, cur & LEAF_MASK, cur_sub, cur_t, o, dn, n1, n2, o_scale, t_best, hit,
                 hit_u, hit_v, hit_patch, stack, stack_sub, sp)
+            sp = _skip_culled(T, stack, sp, t_best)
             if sp > 0:
                 sp -= 1
                 cur, cur_t, cur_sub = _pop(T, stack, stack_sub, sp)
@@ -379,6 +391,26 @@ def _fmax(a, b):
 def _pack(T, ref, t):
     """A stack entry: ``ref`` in the low 32 bits, the bits of ``t`` in the high ones."""
     return T.UInt64(ref) | (T.UInt64(dr.reinterpret_array(T.UInt32, t)) << 32)
+
+
+def _top_culled(T, stack, sp, t_best):
+    """Whether the stack's top entry lies beyond ``t_best`` (false on an empty stack).
+
+    Entry distances are non-negative floats, whose bit patterns order like the floats."""
+    entry = stack[dr.select(sp > 0, sp - 1, 0)]
+    bound = T.UInt32(dr.reinterpret_array(T.UInt32, t_best))
+    return (sp > 0) & (T.UInt32(entry >> 32) > bound)
+
+
+@dr.syntax
+def _skip_culled(T, stack, sp, t_best):
+    """Drop the top entries that a new best hit has culled: a tight loop, where each dropped
+    entry would otherwise cost a whole iteration of the descent."""
+    culled = _top_culled(T, stack, sp, t_best)
+    while dr.hint(culled, max_iterations=-1, label="bezier_skip"):
+        sp -= 1
+        culled = _top_culled(T, stack, sp, t_best)
+    return sp
 
 
 def _pop(T, stack, stack_sub, sp):
@@ -458,6 +490,7 @@ def _visit_leaf(B, leaf, sub, entry_t, o, dn, n1, n2, o_scale, t_best, hit, hit_
         dr.abs(z_lo), dr.abs(z_hi)))
     candidate = (x_lo <= tol) & (x_hi >= -tol) & (y_lo <= tol) & (y_hi >= -tol) & \
         (z_hi > 0.0) & (z_lo <= t_best)
+    candidate &= ~_separated(qx, qy, tol)
     found, t, ul, vl, unique = _solve_candidates(
         T, candidate, qx, qy, qz, tol, t_best, u0, v0, size, a_u, a_v, side)
     patch = dr.gather(T.UInt32, B.leaf_patch, leaf)
@@ -525,9 +558,9 @@ def _push_children(T, split, leaf, sub, depth, qx, qy, qz, tol, entry_t, t_best,
     """Push the four sub-rectangles of ``sub`` where ``split`` (rare: a symbolic branch).
 
     The children are split off here (de Casteljau at the middle) only to cull those whose
-    hull misses the ray and to push the others nearest on top; a visit recomputes them from
-    the leaf. The cull uses twice the visit's tolerance, so it never drops a child that the
-    visit would keep.
+    hull misses the ray (bounding rectangle and :func:`_separated`) and to push the others
+    nearest on top; a visit recomputes them from the leaf. The cull uses twice the visit's
+    tolerance, so it never drops a child that the visit would keep.
     """
     if split:
         sp = _push_split(T, leaf, sub, depth, qx, qy, qz, tol, entry_t, t_best, stack,
@@ -550,6 +583,7 @@ def _push_split(T, leaf, sub, depth, qx, qy, qz, tol, entry_t, t_best, stack, st
             z_lo, z_hi = _fmin(z_lo, cz[m]), _fmax(z_hi, cz[m])
         keep = (x_lo <= wide) & (x_hi >= -wide) & (y_lo <= wide) & (y_hi >= -wide) & \
             (z_hi > -wide) & (z_lo <= t_best + wide)
+        keep &= ~_separated(cx, cy, wide)
         keys.append(dr.select(keep, _fmax(z_lo - wide, entry_t), dr.inf))
         codes.append((depth + 1) | ((su0 + (T.UInt32(c >> 1) << lead)) << 4) |
                      ((sv0 + (T.UInt32(c & 1) << lead)) << 12))
@@ -664,7 +698,8 @@ def _unique_root(qx, qy):
 
     ``F(p) - F(q) = Δu A + Δv B`` with ``A``, ``B`` averages of ``F_u``, ``F_v``, which lie in the
     bounding boxes of their Bézier nets; if ``det(A, B)`` keeps one sign over both boxes
-    (interval arithmetic), ``F(p) = F(q)`` forces ``p = q``.
+    (interval arithmetic), ``F(p) = F(q)`` forces ``p = q``. Where that fails, the test for
+    collapsed edges (:func:`_unique_root_pole`) runs, only on packets that need it.
     """
     def box(pairs):
         xs = [qx[b] - qx[a] for a, b in pairs]
@@ -677,7 +712,19 @@ def _unique_root(qx, qy):
 
     ux0, ux1, uy0, uy1 = box([(4 * i + j, 4 * i + 4 + j) for i in range(3) for j in range(4)])
     vx0, vx1, vy0, vy1 = box([(4 * i + j, 4 * i + j + 1) for i in range(4) for j in range(3)])
+    unique = _det_one_sign(ux0, ux1, uy0, uy1, vx0, vx1, vy0, vy1)
+    return _unique_fallback(qx, qy, unique)
 
+
+@dr.syntax
+def _unique_fallback(qx, qy, unique):
+    if ~unique:
+        unique = _unique_root_pole(qx, qy)
+    return unique
+
+
+def _det_one_sign(ux0, ux1, uy0, uy1, vx0, vx1, vy0, vy1):
+    """Whether ``det(A, B)`` keeps one sign for ``A``, ``B`` in the boxes (interval product)."""
     def mul(a0, a1, b0, b1):
         p = (a0 * b0, a0 * b1, a1 * b0, a1 * b1)
         return (_fmin(_fmin(p[0], p[1]), _fmin(p[2], p[3])),
@@ -687,6 +734,88 @@ def _unique_root(qx, qy):
     m0, m1 = mul(uy0, uy1, vx0, vx1)          # F_u.y * F_v.x
     det_lo, det_hi = p0 - m1, p1 - m0
     return (det_lo > 0.0) | (det_hi < 0.0)
+
+
+def _unique_root_pole(qx, qy):
+    """:func:`_unique_root` where an edge of the net may be collapsed.
+
+    Poles: where an edge of the net is collapsed to one point (say the row ``u = 0``), ``F_v``
+    vanishes there and its box contains 0, so the plain test cannot succeed. Then
+    ``F_v = u G`` with ``G`` in the hull of the other rows' ``v``-differences weighted
+    ``(3, 3/2, 1)`` (``B_i(u) / u`` in the quadratic Bernstein basis), and
+    ``F(p) - F(q) = Δu A + Δv ū G̅`` with ``ū >= 0`` the mean of ``u`` on the segment and
+    ``G̅`` a weighted mean of ``G``: one sign of ``det(A, G)`` over the boxes forces ``p = q``
+    or both points on the collapsed edge, which is one point of the surface. Likewise for the
+    other three edges (the row ``u = 1``: weights ``(1, 3/2, 3)`` on rows 0..2; columns in ``v``).
+    """
+    def box(xs, ys):
+        x_lo, x_hi, y_lo, y_hi = xs[0], xs[0], ys[0], ys[0]
+        for x, y in zip(xs[1:], ys[1:]):
+            x_lo, x_hi = _fmin(x_lo, x), _fmax(x_hi, x)
+            y_lo, y_hi = _fmin(y_lo, y), _fmax(y_hi, y)
+        return x_lo, x_hi, y_lo, y_hi
+
+    def same(ids):
+        ok = (qx[ids[0]] == qx[ids[1]]) & (qy[ids[0]] == qy[ids[1]])
+        for k in ids[2:]:
+            ok &= (qx[ids[0]] == qx[k]) & (qy[ids[0]] == qy[k])
+        return ok
+
+    # Differences along u (i -> i + 1) by column j, and along v (j -> j + 1) by row i.
+    dux = [[qx[4 * i + 4 + j] - qx[4 * i + j] for i in range(3)] for j in range(4)]
+    duy = [[qy[4 * i + 4 + j] - qy[4 * i + j] for i in range(3)] for j in range(4)]
+    dvx = [[qx[4 * i + j + 1] - qx[4 * i + j] for j in range(3)] for i in range(4)]
+    dvy = [[qy[4 * i + j + 1] - qy[4 * i + j] for j in range(3)] for i in range(4)]
+
+    def weighted(dx, dy, lo_edge, hi_edge):
+        """The differences of the 4 lines (rows for ``F_v``, columns for ``F_u``), the
+        collapsed first (last) line replaced by the others weighted (3, 3/2, 1)
+        ((1, 3/2, 3))."""
+        lines_x, lines_y = list(dx), list(dy)
+        for line in range(4):
+            if line in (1, 2):
+                w_a = dr.select(lo_edge, 3.0 if line == 1 else 1.5,
+                                dr.select(hi_edge, 1.5 if line == 1 else 3.0, 1.0))
+                lines_x[line] = [w_a * x for x in dx[line]]
+                lines_y[line] = [w_a * y for y in dy[line]]
+        # Line 0 collapsed (lo_edge): its zero differences become line 3's (weight 1);
+        # line 3 collapsed (hi_edge): become line 0's (weight 1).
+        lines_x[0] = [dr.select(lo_edge, a, b) for a, b in zip(dx[3], dx[0])]
+        lines_y[0] = [dr.select(lo_edge, a, b) for a, b in zip(dy[3], dy[0])]
+        lines_x[3] = [dr.select(hi_edge, a, b) for a, b in zip(dx[0], dx[3])]
+        lines_y[3] = [dr.select(hi_edge, a, b) for a, b in zip(dy[0], dy[3])]
+        return ([x for line in lines_x for x in line], [y for line in lines_y for y in line])
+
+    u0 = same([0, 1, 2, 3])            # row u = 0 collapsed
+    u1 = same([12, 13, 14, 15])        # row u = 1
+    v0 = same([0, 4, 8, 12])           # column v = 0
+    v1 = same([3, 7, 11, 15])          # column v = 1
+    # F_v carries the factor of a collapsed row (u0 first: where both rows collapse, the
+    # other's zero differences stay in the box and the test fails, which is safe).
+    ux0, ux1, uy0, uy1 = box(*weighted(dux, duy, v0, v1 & ~v0))
+    vx0, vx1, vy0, vy1 = box(*weighted(dvx, dvy, u0, u1 & ~u0))
+    return _det_one_sign(ux0, ux1, uy0, uy1, vx0, vx1, vy0, vy1)
+
+
+def _separated(qx, qy, tol):
+    """Whether a line normal to the net's mean ``u`` or ``v`` direction separates the projected
+    control points from the ray (the origin), by more than ``tol``.
+
+    The bounding rectangle in the ray frame is loose for a leaf seen edge-on along a diagonal
+    of the frame (near silhouettes, where misses would be split); these two axes follow the
+    leaf's own edges."""
+    out = None
+    for (a, b, c, d) in ((12, 0, 15, 3), (3, 0, 15, 12)):
+        ex, ey = (qx[a] - qx[b]) + (qx[c] - qx[d]), (qy[a] - qy[b]) + (qy[c] - qy[d])
+        px, py = -ey, ex
+        lo = hi = dr.fma(px, qx[0], py * qy[0])
+        for m in range(1, 16):
+            w = dr.fma(px, qx[m], py * qy[m])
+            lo, hi = _fmin(lo, w), _fmax(hi, w)
+        margin = tol * (dr.abs(px) + dr.abs(py))
+        sep = (lo > margin) | (hi < -margin)
+        out = sep if out is None else out | sep
+    return out
 
 
 def _triangle_start(ax, ay, bx, by, cx, cy, dx, dy):
