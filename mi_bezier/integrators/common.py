@@ -52,8 +52,9 @@ class ExactGeometry:
         self.others = mi.load_dict({"type": "scene",
                                     **{f"shape_{k}": s for k, s in enumerate(others)}})
         self.has_others = len(others) > 0
-        self.emitter_offset = EMITTER_OFFSET_FACTOR * max(
-            [s.tessellation.max_error for s in self.beziers], default=0.0)
+        #: (emitter, offset) of the area emitters that sit on Bézier shapes.
+        self.bezier_emitters = [(s.emitter(), EMITTER_OFFSET_FACTOR * s.tessellation.max_error)
+                                for s in self.beziers if s.emitter() is not None]
         for shape in self.beziers:
             shape.exact_intersector().prepare()  # build and upload before any tracing
 
@@ -79,9 +80,10 @@ class ExactGeometry:
     def shadow_ray(self, si, ds):
         """The visibility ray from ``si`` to the emitter sample ``ds``."""
         ray = si.spawn_ray_to(ds.p)
-        on_bezier = ~ds.delta & (ds.dist < dr.largest(mi.Float))
-        ray.maxt = dr.select(on_bezier, dr.maximum(ray.maxt - self.emitter_offset * 1.0, 0.0),
-                             ray.maxt)
+        offset = mi.Float(0.0)
+        for emitter, length in self.bezier_emitters:
+            offset = dr.select(ds.emitter == mi.EmitterPtr(emitter), length, offset)
+        ray.maxt = dr.maximum(ray.maxt - offset, 0.0)
         return ray
 
 
