@@ -6,7 +6,12 @@ the quadtree of the split under each patch, and a 4-wide BVH over the patches bu
 the Morton order of their centres. One Dr.Jit kernel traces all rays:
 
 - boxes are visited nearest first: a per-lane stack in local memory, the hit children of a node
-  sorted by entry distance; a box farther than the best hit so far is skipped;
+  sorted by entry distance; a box farther than the best hit so far is skipped. A node is one
+  64-byte line: its children's boxes quantized to 8 bits on the node's own grid
+  (:func:`_quantize_nodes`, decoded conservatively), and the four references;
+- a leaf is first tested against its padded oriented box (:func:`_obb_keep`, 12 floats) in
+  the descent, so that most leaves whose hull misses the ray cost a descent step, not a leaf
+  step;
 - the loop is "while-while": lanes descend through inner nodes until each holds a leaf, then
   the costly leaf step runs with most lanes busy;
 - at a leaf, the ray is written as two planes (normals ``n1, n2`` from the direction only; the
@@ -122,7 +127,7 @@ class ExactIntersector:
                                    keep_control_points=True)
         self._arrays = _build_tree(cp, self.hierarchy)
         self.leaf_count = int(self._arrays["leaf_patch"].shape[0])
-        self.node_count = int(self._arrays["node_ref"].shape[0] // 4)
+        self.node_count = int(self._arrays["node_q"].shape[0] // 16)
         self.stack_size = int(self._arrays["stack_size"])
         pts = cp.reshape(-1, 3)
         self.bbox_min, self.bbox_max = pts.min(0), pts.max(0)
@@ -254,7 +259,7 @@ class ExactIntersector:
     def memory_bytes(self) -> int:
         """Bytes of the device buffers (tree, leaves, patches)."""
         a = self._arrays
-        return int(sum(a[k].nbytes for k in ("node_box", "node_ref", "leaf_cp", "leaf_header",
+        return int(sum(a[k].nbytes for k in ("node_q", "leaf_cp", "leaf_header", "leaf_obb",
                                               "leaf_patch", "patch_cp", "patch_scale")))
 
     # ------------------------------------------------------------------ kernels
@@ -324,8 +329,8 @@ def _traverse(B, o, dn, n1, n2, inv_d, t_max, o_scale, active, any_hit, stats=No
     cur = dr.full(T.UInt32, B.root, width)
     cur_t = dr.zeros(T.Float, width)
     cur_sub = dr.zeros(T.UInt32, width)
+    passed = dr.zeros(T.Bool, width)
     t_best = T.Float(t_max)
-    hit = dr.zeros(T.Bool, width)
     hit_u = dr.zeros(T.Float, width)
     hit_v = dr.zeros(T.Float, width)
     hit_patch = dr.zeros(T.UInt32, width)
@@ -338,42 +343,51 @@ def _traverse(B, o, dn, n1, n2, inv_d, t_max, o_scale, active, any_hit, stats=No
     # is done), then run the costly leaf step with most lanes busy.
     while dr.hint(~done, max_iterations=-1, label="bezier_traverse"):
         # ---- Descend to the next leaf that is not culled ----
-        searching = ~done & (((cur & LEAF_BIT) == 0) | (cur_t > t_best))
+        # A leaf is kept only once its oriented box passed (:func:`_obb_keep`), so most
+        # culled leaves cost a cheap descent step instead of a leaf step.
+        searching = ~done & (~passed | (cur_t > t_best))
         while dr.hint(searching, max_iterations=-1, label="bezier_descend"):
             proceed = dr.zeros(T.Bool, width)
             if stats is not None:
                 n_iter += 1
-            if cur_t <= t_best:
+            if (cur_t <= t_best) & ((cur & LEAF_BIT) == 0):
                 cur, cur_t, sp, proceed = _visit_node(B, cur, o, inv_d, t_best, stack, sp)
                 cur_sub = dr.zeros(T.UInt32, width)
+            # A leaf fresh from the node visit, or popped in the last step.
+            if ((cur & LEAF_BIT) != 0) & (cur_t <= t_best) & ~passed:
+                passed = _obb_keep(B, cur & LEAF_MASK, o, dn, t_best, o_scale)
+                proceed = passed
             if ~proceed:
+                passed = dr.zeros(T.Bool, width)
                 if sp > 0:
                     sp -= 1
                     cur, cur_t, cur_sub = _pop(T, stack, stack_sub, sp)
                 else:
                     done |= True
-            searching = ~done & (((cur & LEAF_BIT) == 0) | (cur_t > t_best))
+            searching = ~done & (~passed | (cur_t > t_best))
 
         # ---- Leaf step ----
         if ~done:
             if stats is not None:
                 n_leaf += 1
                 n_sub += dr.select(cur_sub != 0, T.UInt32(1), T.UInt32(0))
-            t_best, hit, hit_u, hit_v, hit_patch, sp = _visit_leaf(
-                B, cur & LEAF_MASK, cur_sub, cur_t, o, dn, n1, n2, o_scale, t_best, hit,
+            t_best, hit_u, hit_v, hit_patch, sp = _visit_leaf(
+                B, cur & LEAF_MASK, cur_sub, cur_t, o, dn, n1, n2, o_scale, t_best,
                 hit_u, hit_v, hit_patch, stack, stack_sub, sp)
             sp = _skip_culled(T, stack, sp, t_best)
+            passed = dr.zeros(T.Bool, width)
             if sp > 0:
                 sp -= 1
                 cur, cur_t, cur_sub = _pop(T, stack, stack_sub, sp)
             else:
                 done |= True
         if any_hit:
-            done |= hit
+            done |= t_best < t_max
 
     if stats is not None:
         stats["iterations"], stats["leaves"], stats["sub"] = n_iter, n_leaf, n_sub
-    return hit, t_best, hit_u, hit_v, hit_patch
+    # A hit lowers t_best (roots are accepted only below it), so no flag is carried.
+    return t_best < t_max, t_best, hit_u, hit_v, hit_patch
 
 
 def _fmin(a, b):
@@ -425,10 +439,17 @@ def _pop(T, stack, stack_sub, sp):
 def _visit_node(B, node, o, inv_d, t_best, stack, sp):
     """Slab-test the four children of ``node``; push the far ones, return the nearest."""
     T = B.types
-    base = node * 6
-    lo_x, lo_y, lo_z, hi_x, hi_y, hi_z = (dr.gather(T.Array4f, B.node_box, base + k)
-                                          for k in range(6))
-    refs = dr.gather(T.Array4u, B.node_ref, node)
+    W0, W1, W2, refs = (dr.gather(T.Array4u, B.node_q, node * 4 + k) for k in range(4))
+    f = lambda w: dr.reinterpret_array(T.Float, w)                  # noqa: E731
+    org = (f(W0.x), f(W0.y), f(W0.z))
+    scl = (f(W0.w), f(W1.x), f(W1.y))
+    q_lo, q_hi = (W1.z, W1.w, W2.x), (W2.y, W2.z, W2.w)
+
+    def decode(k, q):
+        return T.Array4f(*(dr.fma(T.Float((q >> (8 * c)) & 0xFF), scl[k], org[k])
+                           for c in range(4)))
+    lo_x, lo_y, lo_z = (decode(k, q_lo[k]) for k in range(3))
+    hi_x, hi_y, hi_z = (decode(k, q_hi[k]) for k in range(3))
     t0x, t1x = (lo_x - o.x) * inv_d.x, (hi_x - o.x) * inv_d.x
     t0y, t1y = (lo_y - o.y) * inv_d.y, (hi_y - o.y) * inv_d.y
     t0z, t1z = (lo_z - o.z) * inv_d.z, (hi_z - o.z) * inv_d.z
@@ -456,7 +477,30 @@ def _visit_node(B, node, o, inv_d, t_best, stack, sp):
     return ids[0], keys[0], sp, keys[0] < dr.inf
 
 
-def _visit_leaf(B, leaf, sub, entry_t, o, dn, n1, n2, o_scale, t_best, hit, hit_u, hit_v,
+def _obb_keep(B, leaf, o, dn, t_best, o_scale):
+    """Whether the ray meets the leaf's padded oriented box (:func:`_leaf_obbs`) within
+    ``[0, t_best]``: 16 floats instead of the leaf's 48 and a slab test instead of the
+    projection. The runtime margin covers float32 rounding of the dot products."""
+    T = B.types
+    A1, A2, H = (dr.gather(T.Array4f, B.leaf_obb, leaf * 3 + k) for k in range(3))
+    a1, a2 = T.Array3f(A1.x, A1.y, A1.z), T.Array3f(A2.x, A2.y, A2.z)
+    axes = (a1, a2, dr.cross(a1, a2))
+    bounds = ((A1.w, H.x), (A2.w, H.y), (H.z, H.w))
+    margin = 4e-6 * o_scale
+    tiny = 1e-30
+    near, far = T.Float(0.0), T.Float(t_best)
+    for a, (lo, hi) in zip(axes, bounds):
+        p = dr.fma(a.x, o.x, dr.fma(a.y, o.y, a.z * o.z))
+        q = dr.fma(a.x, dn.x, dr.fma(a.y, dn.y, a.z * dn.z))
+        inv = dr.rcp(dr.select(dr.abs(q) < tiny, dr.copysign(tiny, q), q))
+        t0 = (lo - margin - p) * inv
+        t1 = (hi + margin - p) * inv
+        near = _fmax(near, _fmin(t0, t1))
+        far = _fmin(far, _fmax(t0, t1))
+    return near <= far * (1.0 + 4.8e-7)
+
+
+def _visit_leaf(B, leaf, sub, entry_t, o, dn, n1, n2, o_scale, t_best, hit_u, hit_v,
                 hit_patch, stack, stack_sub, sp):
     """Newton on one leaf (or a sub-rectangle of it); returns the updated best-hit record.
 
@@ -503,7 +547,7 @@ def _visit_leaf(B, leaf, sub, entry_t, o, dn, n1, n2, o_scale, t_best, hit, hit_
     split = candidate & ~unique & (depth < MAX_SUB_DEPTH) & (z_lo <= t_best)
     sp = _push_children(T, split, leaf, sub, depth, qx, qy, qz, tol, entry_t, t_best, stack,
                         stack_sub, sp)
-    return t_best, hit | found, hit_u, hit_v, hit_patch, sp
+    return t_best, hit_u, hit_v, hit_patch, sp
 
 
 @dr.syntax
@@ -980,18 +1024,100 @@ def _build_tree(cp, h):
     diag = np.linalg.norm(h.bbox_max[leaves] - h.bbox_min[leaves], axis=1)
     header = np.stack([h.uv_min[leaves, 0] / UV_SCALE, h.uv_min[leaves, 1] / UV_SCALE, size,
                        diag], axis=1)
+    leaf_obb = _leaf_obbs(h.control_points[leaves].reshape(-1, 16, 3), diag)
     patch_cp = cp.reshape(-1, 16, 3).transpose(0, 2, 1)
     flat = cp.reshape(-1, 16, 3)
     patch_scale = np.linalg.norm(flat.max(1) - flat.min(1), axis=1)
     return dict(
-        node_box=np.ascontiguousarray(node_box.reshape(-1)),
-        node_ref=np.ascontiguousarray(node_ref.reshape(-1)),
+        node_q=_quantize_nodes(node_box, node_ref),
         leaf_cp=np.ascontiguousarray(leaf_cp.astype(np.float32).reshape(-1)),
         leaf_header=np.ascontiguousarray(header.astype(np.float32).reshape(-1)),
+        leaf_obb=leaf_obb,
         leaf_patch=h.patch_index[leaves].astype(np.uint32),
         patch_cp=np.ascontiguousarray(patch_cp.astype(np.float32).reshape(-1)),
         patch_scale=patch_scale.astype(np.float32),
         root=root, stack_size=stack_size)
+
+
+def _quantize_nodes(node_box, node_ref):
+    """Nodes as 16 words (one 64-byte line): ``(ox, oy, oz, sx | sy, sz, qlo_x, qlo_y |
+    qlo_z, qhi_x, qhi_y, qhi_z | ref0..3)``; child ``c``'s bound along axis ``k`` is
+    ``fma(q_k >> 8c & 255, s_k, o_k)`` in float32. The codes are chosen, and checked against
+    that float32 decode (with a spare ulp), so that every decoded box contains the float32
+    box it replaces: the slab test stays conservative."""
+    M = node_box.shape[0]
+    lo, hi = node_box[:, 0:3, :].astype(np.float32), node_box[:, 3:6, :].astype(np.float32)
+    valid = (node_ref != EMPTY)[:, None, :] & np.isfinite(lo) & np.isfinite(hi)   # (M,3,4)
+    big = np.float32(np.finfo(np.float32).max)
+    org = np.where(valid, lo, big).min(axis=2)                                # (M, 3)
+    top = np.where(valid, hi, -big).max(axis=2)
+    org = np.where(org <= top, org, 0.0).astype(np.float32)
+    top = np.where(org <= top, top, org).astype(np.float32)
+    ext = top.astype(np.float64) - org.astype(np.float64)
+    scl = np.nextafter((ext / 253.0).astype(np.float32), np.float32(np.inf))
+    # A code step below one ulp (a node thin along an axis, away from the origin) could not
+    # carry the spare ulp the check below asks for: steps are at least an ulp of the bounds.
+    scl = np.maximum(scl, np.spacing(np.maximum(np.abs(org), np.abs(top))))
+    scl = np.maximum(scl, np.float32(1e-30))
+
+    def decode(q):
+        return (org[:, :, None].astype(np.float64)
+                + q.astype(np.float64) * scl[:, :, None].astype(np.float64)).astype(np.float32)
+
+    lo_t = np.where(valid, lo, org[:, :, None])
+    hi_t = np.where(valid, hi, org[:, :, None])
+    o64, s64 = org[:, :, None].astype(np.float64), scl[:, :, None].astype(np.float64)
+    q_lo = np.clip(np.floor((lo_t - o64) / s64), 0, 255).astype(np.int64)
+    q_hi = np.clip(np.ceil((hi_t - o64) / s64), 0, 255).astype(np.int64)
+    for _ in range(8):
+        bad = np.nextafter(decode(q_lo), np.float32(np.inf)) > lo_t
+        q_lo = np.where(bad & (q_lo > 0), q_lo - 1, q_lo)
+        bad = np.nextafter(decode(q_hi), np.float32(-np.inf)) < hi_t
+        q_hi = np.where(bad & (q_hi < 255), q_hi + 1, q_hi)
+    ok_lo = (q_lo == 0) | ~(np.nextafter(decode(q_lo), np.float32(np.inf)) > lo_t)
+    ok_hi = ~(np.nextafter(decode(q_hi), np.float32(-np.inf)) < hi_t)
+    if not (ok_lo.all() and ok_hi.all() and (decode(np.zeros_like(q_lo)) <= lo_t).all()):
+        raise ValueError("node quantization failed")
+    shift = (8 * np.arange(4, dtype=np.uint64))[None, None, :]
+    pack_lo = (q_lo.astype(np.uint64) << shift).sum(axis=2).astype(np.uint32)  # (M, 3)
+    pack_hi = (q_hi.astype(np.uint64) << shift).sum(axis=2).astype(np.uint32)
+    out = np.zeros((M, 16), np.uint32)
+    out[:, 0:3] = org.view(np.uint32)
+    out[:, 3:6] = scl.view(np.uint32)
+    out[:, 6:9] = pack_lo
+    out[:, 9:12] = pack_hi
+    out[:, 12:16] = node_ref
+    return np.ascontiguousarray(out.reshape(-1))
+
+
+def _leaf_obbs(pts, diag):
+    """Oriented boxes of the leaves' control points (float64 in, padded float32 out).
+
+    Axes: the normal of the corners' mean ``u`` and ``v`` directions, the ``u`` direction, and
+    their cross product (the world axes where those degenerate). Each row ``k < 3`` holds the
+    unit axis and the low bound along it; row 3 the three high bounds. The bounds are widened
+    by more than the leaf's root acceptance (residual tolerance, border margin), so the cull
+    drops no leaf where a root would be accepted; see :func:`_obb_keep`."""
+    e_u = (pts[:, 12] - pts[:, 0]) + (pts[:, 15] - pts[:, 3])
+    e_v = (pts[:, 3] - pts[:, 0]) + (pts[:, 15] - pts[:, 12])
+    n = np.cross(e_u, e_v)
+    ln, lu = np.linalg.norm(n, axis=1), np.linalg.norm(e_u, axis=1)
+    ok = (ln > 1e-9 * np.maximum(diag, 1e-300) ** 2) & (lu > 0.0)
+    a3 = np.where(ok[:, None], n / np.where(ok, ln, 1.0)[:, None], [0.0, 0.0, 1.0])
+    a1 = np.where(ok[:, None], e_u / np.where(ok, lu, 1.0)[:, None], [1.0, 0.0, 0.0])
+    a2 = np.cross(a3, a1)
+    axes = np.stack([a1, a2, a3], axis=1)                            # (L, 3, 3)
+    proj = np.einsum("lmc,lkc->lmk", pts, axes)                      # (L, 16, 3)
+    lo, hi = proj.min(1), proj.max(1)
+    scale = np.abs(pts).max(axis=(1, 2))
+    pad = (1e-3 * diag + 1e-5 * scale)[:, None]
+    lo32 = np.nextafter((lo - pad).astype(np.float32), np.float32(-np.inf))
+    hi32 = np.nextafter((hi + pad).astype(np.float32), np.float32(np.inf))
+    out = np.zeros((pts.shape[0], 3, 4), np.float32)
+    out[:, :2, :3] = axes[:, :2]
+    out[:, :2, 3] = lo32[:, :2]
+    out[:, 2] = np.stack([hi32[:, 0], hi32[:, 1], lo32[:, 2], hi32[:, 2]], axis=1)
+    return np.ascontiguousarray(out.reshape(-1))
 
 
 def _morton(points):
@@ -1021,10 +1147,10 @@ class _Buffers:
 
     def __init__(self, arrays):
         T = self.types = _Types()
-        self.node_box = _owned(T.Float, arrays["node_box"], T)
-        self.node_ref = _owned(T.UInt32, arrays["node_ref"], T)
+        self.node_q = _owned(T.UInt32, arrays["node_q"], T)
         self.leaf_cp = _owned(T.Float, arrays["leaf_cp"], T)
         self.leaf_header = _owned(T.Float, arrays["leaf_header"], T)
+        self.leaf_obb = _owned(T.Float, arrays["leaf_obb"], T)
         self.leaf_patch = _owned(T.UInt32, arrays["leaf_patch"], T)
         self.patch_cp = mi.Float(_owned(T.Float, arrays["patch_cp"], T))
         self.patch_scale = mi.Float(_owned(T.Float, arrays["patch_scale"], T))

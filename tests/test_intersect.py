@@ -519,3 +519,19 @@ def test15_scalar_variant_is_refused():
             X.intersect(mi.Ray3f([0.5, 0.5, 1], [0, 0, -1]))
     finally:
         mi.set_variant("llvm_ad_rgb")
+
+
+@pytest.mark.parametrize("offset", [0.0, 5.0, 1e4])
+def test18_builds_for_every_model_and_flat_patches(variant_llvm_ad_rgb, offset):
+    """The tree builds (its compressed node boxes stay conservative) for every procedural
+    model and for patches that are exactly flat along an axis away from the origin, and a ray
+    hits such a flat patch at the right distance."""
+    from mi_bezier import models
+    for make in models.MODELS.values():
+        ExactIntersector(make() + offset)
+    g = np.stack(np.meshgrid(np.linspace(0, 1, 4), np.linspace(0, 1, 4), indexing="ij"), -1)
+    P = np.concatenate([g + offset, np.full((4, 4, 1), 0.7 + offset)], -1)[None]
+    ray = mi.Ray3f(mi.Point3f(offset + 0.5, offset + 0.5, offset + 2.0), mi.Vector3f(0, 0, -1))
+    valid, t, _, _ = ExactIntersector(P).intersect(ray)
+    assert bool(valid[0])
+    assert float(t[0]) == pytest.approx(1.3, abs=1e-5 + 1e-6 * offset)  # float32 at offset
