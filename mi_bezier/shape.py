@@ -8,6 +8,8 @@ it, and keeps the patches themselves for the exact backend.
 
 from __future__ import annotations
 
+import threading
+
 import drjit as dr
 import numpy as np
 
@@ -87,7 +89,8 @@ class BezierShapeBase:
             max_error = default_max_error(world)
         elif not max_error > 0.0:
             raise ValueError(f"{self._where}: max_error must be positive, got {max_error}")
-        mesh = tessellate(world, max_error)
+        mesh, exact = _off_the_pool(lambda: (tessellate(world, max_error),
+                                             ExactIntersector(world)))
 
         mi.Mesh.__init__(self, props.id() or "bezier", mesh.positions.shape[0], mesh.faces.shape[0],
                          props, True, True)
@@ -105,7 +108,7 @@ class BezierShapeBase:
         self.face_patch_index = mesh.face_patch_index
         # Built now (tens of milliseconds), not at the first ray: the build evaluates arrays,
         # which is not allowed once a symbolic loop (e.g. an integrator's) is being traced.
-        self._exact = ExactIntersector(world)
+        self._exact = exact
         self._to_world = matrix
         self._weld = None  # computed at the first control-point update
 
@@ -210,7 +213,7 @@ class BezierShapeBase:
         params["vertex_normals"] = dr.ravel(normals)
         params.update()
         self.control_points, self.control_points_world = detached, world
-        self._exact = ExactIntersector(world)
+        self._exact = _off_the_pool(lambda: ExactIntersector(world))
 
     # ---- Mitsuba object protocol ----
 
@@ -218,6 +221,32 @@ class BezierShapeBase:
         return (f"BezierShape[patches={self.control_points.shape[0]}, "
                 f"triangles={self.tessellation.faces.shape[0]}, "
                 f"max_error={self.tessellation.max_error:.3g}]")
+
+
+def _off_the_pool(build):
+    """Run ``build()`` on a thread of its own and return its result.
+
+    Mitsuba's parallel scene loader constructs shapes inside tasks of Dr.Jit's thread pool.
+    Launching Dr.Jit kernels from there crashed (a segmentation fault in ``dr.eval``,
+    reproduced with 16 shapes in one scene), and serialising the builds with a lock
+    deadlocked the pool; a separate thread launches its kernels like any other client.
+    """
+    if threading.current_thread() is threading.main_thread():
+        return build()
+    result = {}
+
+    def run():
+        try:
+            result["value"] = build()
+        except BaseException as e:  # re-raised in the caller's thread
+            result["error"] = e
+
+    worker = threading.Thread(target=run, name="mi_bezier-build")
+    worker.start()
+    worker.join()
+    if "error" in result:
+        raise result["error"]
+    return result["value"]
 
 
 def _tensor(control_points):

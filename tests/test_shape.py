@@ -186,3 +186,16 @@ def test12_control_points_update_moves_both_backends(variant_llvm_ad_rgb):
     ray = mi.Ray3f(mi.Point3f(0.1, -10.0, 1.0), mi.Vector3f(0, 1, 0))
     assert shape.ray_intersect(ray).p.z[0] == pytest.approx(1.0, abs=1e-4)
     assert shape.control_points_world[..., 2].min() == pytest.approx(0.5)
+
+
+def test13_parallel_loading_of_many_shapes(variant_llvm_ad_rgb, tmp_path):
+    """Mitsuba's parallel loader constructs shapes inside Dr.Jit's thread pool; building
+    several at once there used to crash the process (segmentation fault in dr.eval)."""
+    import numpy as np
+    for k in range(4):
+        write_bpt(tmp_path / f"m{k}.bpt", np.random.default_rng(k).normal(size=(2, 4, 4, 3)))
+    shapes = "".join(f'<shape type="bezier"><string name="filename" value="m{k % 4}.bpt"/>'
+                     "</shape>" for k in range(12))
+    (tmp_path / "scene.xml").write_text(f'<scene version="3.0.0">{shapes}</scene>')
+    scene = mi.load_file(str(tmp_path / "scene.xml"), parallel=True)
+    assert len(scene.shapes()) == 12
