@@ -19,9 +19,9 @@ import mitsuba as mi
 import numpy as np
 
 from mi_bezier import models
-from mi_bezier.bpt import load_bpt
-from mi_bezier.shape import plain_mesh
-from mi_bezier.tessellation import default_max_error, tessellate
+from mi_bezier import load_bpt
+from mi_bezier.plugin.shape import plain_mesh
+from mi_bezier.mesh.tessellation import default_max_error, tessellate
 
 ROOT = Path(__file__).resolve().parents[1]
 TEAPOT = ROOT.parent / "shared" / "data" / "teapot.bpt"

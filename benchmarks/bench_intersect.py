@@ -16,10 +16,10 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from mi_bezier.bpt import load_bpt
-from mi_bezier.intersect import ExactIntersector
-from mi_bezier.tessellation import tessellate
-from mi_bezier.shape import plain_mesh
+from mi_bezier import load_bpt
+from mi_bezier.exact import ExactIntersector
+from mi_bezier.mesh.tessellation import tessellate
+from mi_bezier.plugin.shape import plain_mesh
 
 TEAPOT = "/work/shared/data/teapot.bpt"
 

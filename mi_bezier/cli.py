@@ -44,9 +44,10 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .bpt import BptError, load_bpt
-from .export import write_mesh
-from .tessellation import DEFAULT_RELATIVE_ERROR, default_max_error, tessellate
+from .core.bpt import BptError, load_bpt
+from .core.edges import EDGE_NAMES, edge_statistics
+from .mesh.export import write_mesh
+from .mesh.tessellation import DEFAULT_RELATIVE_ERROR, default_max_error, tessellate
 
 PROG = "mi-bezier"
 DEFAULT_VARIANT = "llvm_ad_rgb"
@@ -55,7 +56,6 @@ DEFAULT_PASS_SPP = 16
 RESOLUTION_DEFAULTS = (("res_x", "res_y"), ("resx", "resy"), ("width", "height"))
 #: Scripts ``bench`` runs from the repository's ``benchmarks/`` folder, when present.
 BENCHMARKS = ("bench_build.py", "bench_intersect.py")
-_EDGE_NAMES = ("v=0", "u=1", "v=1", "u=0")
 
 
 class CliError(Exception):
@@ -416,8 +416,8 @@ def _run_info(args) -> int:
     mi = _set_variant(args.variant)
     _declared_defaults(path)  # a clear message for malformed XML
     scene = mi.load_file(str(path), **dict(args.define))
-    from .shape import shape_class
-    shapes = [s for s in scene.shapes() if isinstance(s, shape_class())]
+    from .plugin.shape import is_bezier
+    shapes = [s for s in scene.shapes() if is_bezier(s)]
     print(f"{path.name}: {len(shapes)} bezier shape{'s' * (len(shapes) != 1)}")
     for k, shape in enumerate(shapes):
         name = f"shape '{shape.id()}'" if shape.id() else f"bezier shape {k}"
@@ -447,7 +447,7 @@ def _describe(name, control_points, max_error=None):
     print(f"  bounding box:    min {_vector(lo)}  max {_vector(hi)}  diagonal "
           f"{np.linalg.norm(hi - lo):.4g} (of the control points)")
     print(f"  collapsed edges: {len(edges['collapsed'])}"
-          + _listing(f"patch {p} {_EDGE_NAMES[e]}" for p, e in edges["collapsed"]))
+          + _listing(f"patch {p} {EDGE_NAMES[e]}" for p, e in edges["collapsed"]))
     print(f"  collapsed rows:  {len(edges['collapsed_inner'])} interior control-point rows or "
           "columns" + _listing(edges["collapsed_inner"]))
     print(f"  shared edges:    {edges['shared']} (joining {edges['shared_members']} patch "
@@ -460,46 +460,6 @@ def _describe(name, control_points, max_error=None):
           f"triangles, max_error {tolerance}, certified error {mesh.certified_error:.3g}, "
           f"built in {built:.2f} s")
     _warn_if_uncertified(mesh)
-
-
-def edge_statistics(control_points) -> dict:
-    """Collapsed, shared and open boundary curves of ``(N, 4, 4, 3)`` patches.
-
-    A boundary curve is collapsed when its four control points coincide (a pole). Two patch
-    edges are shared when their control points are equal, in either direction (the test the
-    tessellation uses to keep seams crack-free); collapsed edges are never counted as shared.
-
-    Returns:
-        A dict with ``collapsed`` (list of ``(patch, edge)``, edge ``0: v=0, 1: u=1, 2: v=1,
-        3: u=0``), ``collapsed_inner`` (descriptions of interior control-point rows or columns
-        that collapse to a point), ``shared`` (curves met by two or more patch edges),
-        ``shared_members`` (the patch edges on them), ``open`` (curves of one patch edge) and
-        ``nonmanifold`` (curves of three or more).
-    """
-    cp = np.asarray(control_points, dtype=np.float64)
-    curves = np.stack([cp[:, :, 0], cp[:, 3, :], cp[:, :, 3], cp[:, 0, :]], axis=1)
-    collapsed = np.all(curves == curves[:, :, :1], axis=(2, 3))            # (N, 4)
-    forward = curves.reshape(-1, 12)
-    backward = curves[:, :, ::-1].reshape(-1, 12)
-    # Canonical direction: the lexicographically smaller reading of the curve.
-    differ = forward != backward
-    first = np.argmax(differ, axis=1)
-    rows = np.arange(forward.shape[0])
-    flip = differ.any(axis=1) & (backward[rows, first] < forward[rows, first])
-    canonical = np.where(flip[:, None], backward, forward)[~collapsed.reshape(-1)]
-    if canonical.shape[0]:
-        _, counts = np.unique(canonical, axis=0, return_counts=True)
-    else:
-        counts = np.zeros(0, dtype=np.int64)
-
-    inner_rows = np.all(cp[:, 1:3, :] == cp[:, 1:3, :1], axis=(2, 3))     # (N, 2): i = 1, 2
-    inner_cols = np.all(cp[:, :, 1:3] == cp[:, :1, 1:3], axis=(1, 3))     # (N, 2): j = 1, 2
-    inner = [f"patch {p} row i={i + 1}" for p, i in zip(*np.nonzero(inner_rows))]
-    inner += [f"patch {p} column j={j + 1}" for p, j in zip(*np.nonzero(inner_cols))]
-    return dict(collapsed=[(int(p), int(e)) for p, e in zip(*np.nonzero(collapsed))],
-                collapsed_inner=inner,
-                shared=int(np.sum(counts >= 2)), shared_members=int(counts[counts >= 2].sum()),
-                open=int(np.sum(counts == 1)), nonmanifold=int(np.sum(counts >= 3)))
 
 
 def _listing(items, limit=8):

@@ -14,7 +14,7 @@ import pytest
 import mi_bezier  # noqa: F401  (first: selects libLLVM, registers the plugin)
 import mitsuba as mi
 from mi_bezier import cli
-from mi_bezier.bpt import write_bpt
+from mi_bezier import write_bpt
 
 TEAPOT = Path(__file__).resolve().parents[2] / "shared/data/teapot.bpt"
 needs_teapot = pytest.mark.skipif(not TEAPOT.is_file(),

@@ -169,10 +169,11 @@ def test06_to_world_position(variant_llvm_ad_rgb):
 
 
 def test07_exact_aov_channels(variant_llvm_ad_rgb):
-    """Channel names follow Mitsuba's aov syntax; bad AOV strings are rejected."""
+    """Channel names are those of Mitsuba's `aov` (one-channel AOVs take a suffix: `.T`);
+    bad AOV strings are rejected with its message (see `test_exact_aov` for the details)."""
     integrator = mi.load_dict({"type": "exact_aov", "aovs": "dd.y:depth,nn:sh_normal,uv:uv"})
-    assert list(integrator.aov_names()) == ["dd.y", "nn.X", "nn.Y", "nn.Z", "uv.U", "uv.V"]
-    with pytest.raises(Exception, match="invalid AOV"):
+    assert list(integrator.aov_names()) == ["dd.y.T", "nn.X", "nn.Y", "nn.Z", "uv.U", "uv.V"]
+    with pytest.raises(Exception, match='Invalid AOV type "curvature"'):
         mi.load_dict({"type": "exact_aov", "aovs": "dd:curvature"})
 
 

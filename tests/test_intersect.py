@@ -20,10 +20,10 @@ import mitsuba as mi
 sys.path.insert(0, os.path.dirname(__file__))
 import reference  # noqa: E402
 
-from mi_bezier.bpt import load_bpt  # noqa: E402
-from mi_bezier.intersect import ExactIntersector  # noqa: E402
-from mi_bezier.tessellation import tessellate
-from mi_bezier.shape import plain_mesh
+from mi_bezier import load_bpt  # noqa: E402
+from mi_bezier.exact import ExactIntersector  # noqa: E402
+from mi_bezier.mesh.tessellation import tessellate
+from mi_bezier.plugin.shape import plain_mesh
 
 TEAPOT = "/work/shared/data/teapot.bpt"
 
@@ -346,15 +346,14 @@ def test08_poles():
     valid, t, uv, index = trace(X, o, d)
     compare("poles", cp, o, d, valid, t, ref, excuse_grazing=0.01)
     ray = mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)))
-    g = X.surface_interaction(ray, mi.Float(t), mi.Point2f(*uv.T), mi.UInt32(index),
-                              mi.Bool(valid))
+    g = X.surface(mi.Point2f(*uv.T), mi.UInt32(index), mi.Bool(valid))
     n = g["n"].numpy().T[valid]
     assert np.all(np.isfinite(n))
     assert np.allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-4)
     # Exactly at the pole parameters too.
     uvp = mi.Point2f(mi.Float([0.0, 0.0, 1.0]), mi.Float([0.0, 0.5, 1.0]))
     for k in range(len(cp)):
-        g = X.surface_interaction(ray, mi.Float(1.0), uvp, mi.UInt32(k), True)
+        g = X.surface(uvp, mi.UInt32(k), True)
         assert np.all(np.isfinite(g["n"].numpy()))
 
 
@@ -406,16 +405,23 @@ def test10_grazing_rays():
             max_rel_dt=1e-2, max_bad_fraction=0.0)
 
 
+def bezier_shape(cp, **extra):
+    """A ``bezier`` shape of world-space control points ``cp``."""
+    return mi.load_dict({"type": "bezier", "control_points": mi.TensorXf(
+        cp.astype(np.float32).ravel(), shape=cp.shape), **extra})
+
+
 def test11_spawned_rays_do_not_rehit():
     """A ray spawned from a hit (``si.spawn_ray``) does not find the same point again."""
     cp = teapot()
-    X = ExactIntersector(cp)
+    shape = bezier_shape(cp)
+    X = shape.exact_intersector()
     o, d = camera_rays(cp, 4000, 11)
     valid, t, uv, index = trace(X, o, d)
     o, d, t, uv, index = o[valid], d[valid], t[valid], uv[valid], index[valid]
     ray = mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)))
-    si = dr.zeros(mi.SurfaceInteraction3f, len(t))
-    si = X.fill_surface_interaction(si, ray, mi.Float(t), mi.Point2f(*uv.T), mi.UInt32(index))
+    si = shape.ray_intersect(ray)
+    assert np.allclose(si.t.numpy(), t, rtol=1e-5)
     rng = np.random.default_rng(12)
     w = rng.normal(size=(len(t), 3))
     w /= np.linalg.norm(w, axis=1, keepdims=True)
@@ -470,9 +476,7 @@ def test13_surface_interaction():
     o, d = camera_rays(cp, 2000, 14)
     valid, t, uv, index = trace(X, o, d)
     ray = mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)))
-    args = (ray, mi.Float(t), mi.Point2f(*uv.T), mi.UInt32(index), mi.Bool(valid))
-    g = X.surface_interaction(*args)
-    g_flip = X.surface_interaction(*args, flip_normals=True)
+    g = X.surface(mi.Point2f(*uv.T), mi.UInt32(index), mi.Bool(valid))
     p, n = g["p"].numpy().T[valid], g["n"].numpy().T[valid]
     S, S_u, S_v = reference.evaluate(cp[index[valid]], uv[valid, 0], uv[valid, 1])
     diag = diagonal(cp)
@@ -483,17 +487,25 @@ def test13_surface_interaction():
     good = np.linalg.norm(N, axis=1) > 1e-6
     N = N[good] / np.linalg.norm(N[good], axis=1, keepdims=True)
     assert np.abs(n[good] - N).max() < 1e-3
-    assert np.allclose(g_flip["n"].numpy().T[valid], -n)
     assert np.allclose(g["dp_du"].numpy().T[valid], S_u, atol=1e-4 * diag)
     assert np.allclose(g["dp_dv"].numpy().T[valid], S_v, atol=1e-4 * diag)
-    assert np.all(np.isinf(g["t"].numpy()[~valid]))
-    si = X.fill_surface_interaction(dr.zeros(mi.SurfaceInteraction3f, len(t)), *args)
-    assert np.allclose(si.sh_frame.n.numpy().T[valid], n)
-    wi = si.wi.numpy().T[valid]
-    assert np.allclose(np.linalg.norm(wi, axis=1), 1.0, atol=1e-4)
-    pi = X.preliminary_intersection(ray)
-    assert np.all(np.isfinite(pi.t.numpy()) == valid)
-    assert np.allclose(pi.t.numpy()[valid], t[valid])
+    # The shape's records: the same geometry, flipped normals, Mitsuba's wi, t = inf on misses.
+    for flip in (False, True):
+        shape = bezier_shape(cp, flip_normals=flip)
+        si = shape.ray_intersect(ray)
+        assert np.all(si.is_valid().numpy() == valid)
+        assert np.all(np.isinf(si.t.numpy()[~valid]))
+        assert np.abs(si.p.numpy().T[valid] - p).max() < 1e-5 * diag
+        assert np.abs(si.n.numpy().T[valid] - (-n if flip else n)).max() < 1e-4, \
+            np.abs(si.n.numpy().T[valid] - (-n if flip else n)).max()
+        assert np.allclose(si.sh_frame.n.numpy().T[valid], si.n.numpy().T[valid])
+        wi = si.wi.numpy().T[valid]
+        assert np.allclose(np.linalg.norm(wi, axis=1), np.linalg.norm(d[valid], axis=1),
+                           rtol=1e-4)
+        pi = shape.ray_intersect_preliminary(ray)
+        assert np.all(pi.is_valid().numpy() == valid)
+        assert np.all(np.isfinite(pi.t.numpy()) == valid)
+        assert np.allclose(pi.t.numpy()[valid], t[valid])
 
 
 @pytest.mark.parametrize("variant", ["llvm_ad_mono", "llvm_ad_spectral", "llvm_ad_spectral_polarized"])

@@ -333,7 +333,7 @@ def test14_backdrop():
 
 
 def test15_main_writes_bpt(tmp_path):
-    from mi_bezier.bpt import load_bpt
+    from mi_bezier import load_bpt
 
     models.main([str(tmp_path), "torus", "bottle"])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bottle.bpt", "torus.bpt"]

@@ -24,7 +24,8 @@ import numpy as np
 import pytest
 
 import mi_bezier  # noqa: F401  (before any mi.set_variant)
-from mi_bezier import bpt, models
+from mi_bezier import models
+from mi_bezier.core import bpt
 import mitsuba as mi
 
 import make_references
@@ -272,8 +273,8 @@ def test04_exact_aov_closed_form(variant_llvm_ad_rgb, name, camera):
     sensor = scene.sensors()[0]
     integrator = mi.load_dict({"type": "exact_aov", "aovs": AOVS})
     assert list(integrator.aov_names()) == [
-        "dd", "nn.X", "nn.Y", "nn.Z", "ng.X", "ng.Y", "ng.Z", "uv.U", "uv.V",
-        "pp.X", "pp.Y", "pp.Z", "pi"]
+        "dd.T", "nn.X", "nn.Y", "nn.Z", "ng.X", "ng.Y", "ng.Z", "uv.U", "uv.V",
+        "pp.X", "pp.Y", "pp.Z", "pi.I"]   # Mitsuba's aov names
 
     # One exact ray per pixel centre, and the truth at the pixel corners to find silhouettes.
     col, row = np.meshgrid(np.arange(WIDTH) + 0.5, np.arange(HEIGHT) + 0.5)

@@ -8,7 +8,7 @@ import pytest
 import mi_bezier  # noqa: F401  (first: selects libLLVM, registers the plugin)
 import mitsuba as mi
 from mi_bezier import models
-from mi_bezier.bpt import load_bpt
+from mi_bezier import load_bpt
 
 SCENES = Path(__file__).parents[1] / "scenes"
 TEAPOT = Path(__file__).parents[2] / "shared/data/teapot.bpt"

@@ -1,9 +1,9 @@
 """Certified, crack-free triangle meshes from the leaves of the subdivision.
 
-Every leaf of the quadtree (see :mod:`mi_bezier.subdivision`) becomes two triangles, or a fan
+Every leaf of the quadtree (see :mod:`mi_bezier.core.subdivision`) becomes two triangles, or a fan
 around its centre where finer neighbours put extra vertices on its edges. The construction
 guarantees, for every point of every triangle, a distance to the surface point of the same
-``(u, v)`` of at most the leaf's error bound ``flatness + twist / 4`` (see :func:`leaf_test`),
+``(u, v)`` of at most the leaf's error bound ``flatness + twist / 4`` (:func:`~mi_bezier.core.subdivision.leaf_error`),
 which the subdivision drives below ``max_error``:
 
 - the surface deviates from the bilinear patch ``L`` through the leaf's corners by at most the
@@ -27,8 +27,10 @@ from dataclasses import dataclass
 import drjit as dr
 import numpy as np
 
-from . import patch as patch_math
-from .subdivision import UV_SCALE, Hierarchy, array_module, flatness, subdivide
+from ..core import patch as patch_math
+from ..core import patches
+from ..core.edges import PatchEdges, edge_points
+from ..core.subdivision import UV_SCALE, Hierarchy, array_module, leaf_error, subdivide
 
 #: Default ``max_error`` relative to the diagonal of the model's bounding box.
 DEFAULT_RELATIVE_ERROR = 1e-4
@@ -81,8 +83,7 @@ def leaf_test(max_error: float):
         A ``leaf_test(P, depth) -> (leaf, error)`` callable for :func:`subdivide`.
     """
     def test(P, depth):
-        distance, twist = flatness(P)
-        error = distance + 0.25 * twist
+        error = leaf_error(P)
         return error <= max_error, error
     return test
 
@@ -99,7 +100,7 @@ def tessellate(control_points, max_error: float | None = None) -> Tessellation:
     Returns:
         The :class:`Tessellation`.
     """
-    cp = np.ascontiguousarray(control_points, dtype=np.float64)
+    cp = patches.validate(control_points)
     if max_error is None:
         max_error = default_max_error(cp)
     max_error = float(max_error)
@@ -115,7 +116,7 @@ def tessellate(control_points, max_error: float | None = None) -> Tessellation:
     U0, V0, U1, V1 = lo[:, 0], lo[:, 1], lo[:, 0] + size, lo[:, 1] + size
     corners = np.stack([np.concatenate([patch] * 4), np.concatenate([U0, U1, U1, U0]),
                         np.concatenate([V0, V0, V1, V1])], axis=1)
-    edges = _PatchEdges(cp)
+    edges = PatchEdges(cp)
     keys = np.unique(np.concatenate([_key_h(corners), _key_h(edges.union_breakpoints(corners))]))
 
     # ---- Extra vertices on each leaf edge (T-junctions) ----
@@ -226,95 +227,6 @@ def _interleave(parts, rows):
     return flat[flat >= 0], counts
 
 
-class _PatchEdges:
-    """The four boundary curves of every patch, grouped where patches share them.
-
-    Edge ``e`` of a patch, with its parameter ``t`` running along the listed control points:
-    ``0: v = 0, P[i][0], t = u``; ``1: u = 1, P[3][j], t = v``; ``2: v = 1, P[i][3], t = u``;
-    ``3: u = 0, P[0][j], t = v``. Each curve is stored once in a canonical direction
-    (the lexicographically smaller of the two readings); ``reversed`` says which way each patch
-    edge runs relative to it.
-    """
-
-    def __init__(self, cp):
-        curves = np.stack([cp[:, :, 0], cp[:, 3, :], cp[:, :, 3], cp[:, 0, :]], axis=1)
-        flat = curves.reshape(-1, 12)                       # (N * 4, 12), row = 4 * patch + e
-        backwards = curves[:, :, ::-1].reshape(-1, 12)
-        self.reversed = _lexicographic_less(backwards, flat)
-        canonical = np.where(self.reversed[:, None], backwards, flat)
-        degenerate = np.all(flat == np.tile(flat[:, :3], 4), axis=1)
-        # Collapsed edges (poles) stand alone: matching them would only join points.
-        unique, group = np.unique(canonical, axis=0, return_inverse=True)
-        group = group.reshape(-1)
-        loners = np.flatnonzero(degenerate)
-        self.group = group.copy()
-        self.group[loners] = unique.shape[0] + np.arange(loners.size)
-        self.curves = np.concatenate([unique, canonical[loners]]).reshape(-1, 4, 3)
-
-    def canonical_parameter(self, row, t):
-        """Integer parameter along the canonical curve for parameter ``t`` on edge ``row``."""
-        return np.where(self.reversed[row], UV_SCALE - t, t)
-
-    def union_breakpoints(self, corners):
-        """Vertices each patch edge needs so that all patches sharing it agree.
-
-        Args:
-            corners: ``(M, 3)`` rows ``(patch, U, V)`` of leaf corners.
-
-        Returns:
-            ``(K, 3)`` rows ``(patch, U, V)``: every breakpoint of every edge of a group,
-            expressed on every member edge of that group.
-        """
-        rows, t, _ = _edge_points(corners)
-        group = self.group[rows]
-        T = self.canonical_parameter(rows, t)
-        pairs = np.unique(np.stack([group, T], 1), axis=0)
-        # Members of each group, contiguous after sorting.
-        members = np.argsort(self.group, kind="stable")
-        first = np.searchsorted(self.group[members], np.arange(self.group.max() + 1))
-        count = np.bincount(self.group, minlength=self.group.max() + 1)
-        n = count[pairs[:, 0]]
-        owner = np.repeat(np.arange(pairs.shape[0]), n)
-        rank = np.arange(owner.size) - np.repeat(np.cumsum(n) - n, n)
-        row = members[first[pairs[owner, 0]] + rank]
-        t_member = self.canonical_parameter(row, pairs[owner, 1])
-        return _edge_uv(row, t_member)
-
-
-def _lexicographic_less(a, b):
-    """Row-wise ``a < b`` in lexicographic order."""
-    differ = a != b
-    first = np.argmax(differ, axis=1)
-    rows = np.arange(a.shape[0])
-    return differ.any(axis=1) & (a[rows, first] < b[rows, first])
-
-
-def _edge_points(puv):
-    """Edge rows ``4 * patch + e`` and parameters of the points that lie on patch edges.
-
-    Returns:
-        ``(rows, t, point)``: for each (point, edge) incidence, the edge row, the parameter
-        along the edge and the index of the point in ``puv``. A corner lies on two edges and
-        is listed for both.
-    """
-    p, U, V = puv[:, 0], puv[:, 1], puv[:, 2]
-    rows, ts, points = [], [], []
-    for e, on, t in ((0, V == 0, U), (1, U == UV_SCALE, V), (2, V == UV_SCALE, U),
-                     (3, U == 0, V)):
-        rows.append(4 * p[on] + e)
-        ts.append(t[on])
-        points.append(np.flatnonzero(on))
-    return np.concatenate(rows), np.concatenate(ts), np.concatenate(points)
-
-
-def _edge_uv(row, t):
-    """``(patch, U, V)`` of parameter ``t`` on edge rows ``row``."""
-    p, e = row // 4, row % 4
-    U = np.select([e == 0, e == 1, e == 2], [t, UV_SCALE, t], 0)
-    V = np.select([e == 0, e == 1, e == 2], [0, t, UV_SCALE], t)
-    return np.stack([p, U, V], 1)
-
-
 def _vertex_attributes(cp, puv, edges):
     """Positions (float64) and normals of vertices given as ``(patch, U, V)`` rows.
 
@@ -325,15 +237,9 @@ def _vertex_attributes(cp, puv, edges):
     Float, Array3, UInt32 = backend.Float64, backend.Array3f64, backend.UInt32
     p, U, V = puv[:, 0], puv[:, 1], puv[:, 2]
     u, v = U / UV_SCALE, V / UV_SCALE
-    flat = cp.reshape(-1, 16, 3)
     index = UInt32(p.astype(np.uint32))
-    P = [dr.gather(Array3, Array3(*(Float(flat[:, k, c]) for c in range(3))), index)
-         for k in range(16)]
-    uf, vf = Float(u), Float(v)
-    S, S_u, S_v = patch_math.evaluate(P, uf, vf)
-    extent = cp.reshape(-1, 16, 3)
-    scale = Float(np.linalg.norm(extent.max(1) - extent.min(1), axis=1)[p])
-    n = patch_math.normal(P, uf, vf, S_u, S_v, scale)
+    P = patches.gather(Array3, Float(cp.reshape(-1)), index)
+    S, _, _, n = patches.surface(P, Float(u), Float(v), Float(patch_math.normal_scale(cp)[p]))
     dr.eval(S, n)
     positions = S.numpy().T.copy()
     normals = n.numpy().T.copy()
@@ -342,7 +248,7 @@ def _vertex_attributes(cp, puv, edges):
     on_u = (U == 0) | (U == UV_SCALE)
     on_v = (V == 0) | (V == UV_SCALE)
     edge = np.flatnonzero(on_u ^ on_v)
-    rows, t, point = _edge_points(puv[edge])
+    rows, t, point = edge_points(puv[edge])
     T = edges.canonical_parameter(rows, t) / UV_SCALE
     curve = edges.curves[edges.group[rows]]
     B = np.stack(patch_math.bernstein(T), axis=1)          # (K, 4)

@@ -14,6 +14,8 @@ import os
 
 import numpy as np
 
+from . import patches
+
 
 class BptError(ValueError):
     """A malformed ``.bpt`` file; the message names the file and the line or patch."""
@@ -106,9 +108,7 @@ def write_bpt(filename, control_points) -> None:
         filename: path of the file to write.
         control_points: array of shape ``(N, 4, 4, 3)``.
     """
-    P = np.asarray(control_points, dtype=np.float64)
-    if P.ndim != 4 or P.shape[1:] != (4, 4, 3) or P.shape[0] == 0:
-        raise ValueError(f"control_points must have shape (N, 4, 4, 3), got {P.shape}")
+    P = patches.validate(control_points, os.fspath(filename))
     lines = [str(P.shape[0])]
     for patch in P:
         lines.append("3 3")

@@ -17,6 +17,9 @@ from dataclasses import dataclass, field
 import drjit as dr
 import numpy as np
 
+from . import patches
+from .patch import split_curve
+
 #: Parameter rectangles are integers in ``[0, 2**UV_BITS]``.
 UV_BITS = 20
 UV_SCALE = 1 << UV_BITS
@@ -105,9 +108,7 @@ def subdivide(control_points, leaf_test, max_depth: int = MAX_DEPTH,
     """
     backend = array_module()
     Float, Array3, UInt32 = backend.Float64, backend.Array3f64, backend.UInt32
-    cp = np.ascontiguousarray(control_points, dtype=np.float64)
-    if cp.ndim != 4 or cp.shape[1:] != (4, 4, 3) or cp.shape[0] == 0:
-        raise ValueError(f"control_points must have shape (N, 4, 4, 3), got {cp.shape}")
+    cp = patches.validate(control_points)
     max_depth = min(int(max_depth), MAX_DEPTH)
 
     flat = cp.reshape(-1, 16, 3)
@@ -120,7 +121,7 @@ def subdivide(control_points, leaf_test, max_depth: int = MAX_DEPTH,
     while True:
         leaf, error = leaf_test(P, depth)
         leaf = leaf | (depth >= max_depth)
-        lo, hi = _bounds(P)
+        lo, hi = bounds(P)
         dr.eval(leaf, error, lo, hi)
         record = dict(patch_index=patch, uv_min=uv, is_leaf=leaf.numpy().astype(bool),
                       error=error.numpy(), bbox_min=lo.numpy().T, bbox_max=hi.numpy().T)
@@ -148,20 +149,13 @@ def subdivide(control_points, leaf_test, max_depth: int = MAX_DEPTH,
     return _concatenate(levels)
 
 
-def _bounds(P):
-    """Componentwise bounding box of the 16 control points."""
+def bounds(P):
+    """Componentwise bounding box ``(lo, hi)`` of the 16 control points (it contains the
+    sub-patch, by the convex-hull property)."""
     lo, hi = P[0], P[0]
     for p in P[1:]:
         lo, hi = dr.minimum(lo, p), dr.maximum(hi, p)
     return lo, hi
-
-
-def _split_curve(a0, a1, a2, a3):
-    """De Casteljau at ``t = 1/2``: the control points of both halves of a cubic."""
-    b0, b1, b2 = (a0 + a1) * 0.5, (a1 + a2) * 0.5, (a2 + a3) * 0.5
-    c0, c1 = (b0 + b1) * 0.5, (b1 + b2) * 0.5
-    d = (c0 + c1) * 0.5
-    return (a0, b0, c0, d), (d, c1, b2, a3)
 
 
 def _split(P, inner, backend):
@@ -175,13 +169,13 @@ def _split(P, inner, backend):
     # ---- Split along u (over the rows i) ----
     rows = [None] * 16
     for j in range(4):
-        left, right = _split_curve(*(Q[4 * i + j] for i in range(4)))
+        left, right = split_curve(*(Q[4 * i + j] for i in range(4)))
         for i in range(4):
             rows[4 * i + j] = dr.select(s, right[i], left[i])
     # ---- Split along v (over the columns j) ----
     out = [None] * 16
     for i in range(4):
-        left, right = _split_curve(*rows[4 * i:4 * i + 4])
+        left, right = split_curve(*rows[4 * i:4 * i + 4])
         for j in range(4):
             out[4 * i + j] = dr.select(t, right[j], left[j])
     dr.eval(out)
@@ -235,3 +229,20 @@ def flatness(P):
             distance = d if distance is None else dr.maximum(distance, d)
     twist = dr.norm(P00 - P30 - P03 + P33)
     return distance, twist
+
+
+def leaf_error(P):
+    """Certified distance bound between a sub-patch and its two corner triangles.
+
+    ``flatness + twist / 4`` (see :func:`flatness`): the surface lies within ``flatness`` of the
+    bilinear patch through its corners, which lies within ``twist / 4`` of the two triangles
+    split along a diagonal. Both backends' leaf tests are built on this one bound.
+
+    Args:
+        P: 16 control points ``P[4*i + j]`` (Dr.Jit three-vectors).
+
+    Returns:
+        Dr.Jit float, in the units of the control points.
+    """
+    distance, twist = flatness(P)
+    return distance + 0.25 * twist

@@ -5,7 +5,8 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
-from .common import ExactGeometry, make_class, mis_weight
+from ..variants import variant_class
+from .geometry import ExactGeometry, mis_weight
 
 
 class ExactPathIntegratorBase:
@@ -28,7 +29,7 @@ class ExactPathIntegratorBase:
     Unidirectional path tracing with emitter sampling, BSDF sampling and multiple importance
     sampling (balance heuristic), like Mitsuba's ``path`` and with its parameters, except that
     every ``bezier`` shape is intersected with its exact subdivision + Newton routine instead
-    of its triangles (see :class:`~mi_bezier.integrators.common.ExactGeometry`); other shapes
+    of its triangles (see :class:`~mi_bezier.plugin.integrators.geometry.ExactGeometry`); other shapes
     are intersected as usual. Surfaces only: media are not traced. JIT variants only.
     """
 
@@ -117,5 +118,5 @@ class ExactPathIntegratorBase:
 
 
 def register():
-    cls = make_class("ExactPathIntegrator", ExactPathIntegratorBase, mi.SamplingIntegrator)
+    cls = variant_class("ExactPathIntegrator", ExactPathIntegratorBase, "SamplingIntegrator")
     mi.register_integrator("exact_path", lambda props: cls(props))

@@ -1,6 +1,5 @@
 """Integrators that intersect ``bezier`` shapes exactly (Mitsuba 3.9.1 cannot call a Python
-intersection from its native integrators). Registered with the shape by ``import mi_bezier``.
-"""
+intersection from its native integrators): ``exact_path`` and ``exact_aov``."""
 
 import mitsuba as mi
 

@@ -1,4 +1,4 @@
-"""Writing a :class:`~mi_bezier.tessellation.Tessellation` as a PLY or OBJ triangle mesh.
+"""Writing a :class:`~mi_bezier.mesh.tessellation.Tessellation` as a PLY or OBJ triangle mesh.
 
 Both writers are vectorized with numpy (no Python loop over vertices or faces) and keep every
 vertex attribute of the tessellation: position, unit normal and the patch's own ``(u, v)``.
@@ -32,7 +32,7 @@ def write_mesh(filename, mesh, comment: str | None = None) -> None:
 
     Args:
         filename: a path ending in ``.ply`` or ``.obj`` (case-insensitive).
-        mesh: a :class:`~mi_bezier.tessellation.Tessellation`.
+        mesh: a :class:`~mi_bezier.mesh.tessellation.Tessellation`.
         comment: optional one-line comment stored in the file's header.
 
     Raises:
@@ -51,7 +51,7 @@ def write_ply(filename, mesh, comment: str | None = None) -> None:
 
     Args:
         filename: path of the file to write.
-        mesh: a :class:`~mi_bezier.tessellation.Tessellation`.
+        mesh: a :class:`~mi_bezier.mesh.tessellation.Tessellation`.
         comment: optional one-line comment stored in the header.
     """
     positions, normals, texcoords, faces = _arrays(mesh)
@@ -83,7 +83,7 @@ def write_obj(filename, mesh, comment: str | None = None) -> None:
 
     Args:
         filename: path of the file to write.
-        mesh: a :class:`~mi_bezier.tessellation.Tessellation`.
+        mesh: a :class:`~mi_bezier.mesh.tessellation.Tessellation`.
         comment: optional one-line comment stored at the top of the file.
     """
     positions, normals, texcoords, faces = _arrays(mesh)

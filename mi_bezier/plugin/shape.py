@@ -1,9 +1,10 @@
-"""The ``bezier`` shape plugin: bicubic Bézier patches as a Mitsuba mesh (the mesh backend).
+"""The ``bezier`` shape plugin: bicubic Bézier patches as a Mitsuba shape.
 
 Mitsuba 3.9.1 lets Python subclass ``mi.Mesh`` only, and the scene sends rays of native
 integrators to Embree with the mesh's triangles. This shape therefore serves a certified,
-crack-free tessellation of its patches (:mod:`mi_bezier.tessellation`), so every integrator renders
-it, and keeps the patches themselves for the exact backend.
+crack-free tessellation of its patches (the mesh backend, :mod:`mi_bezier.mesh`), so every
+integrator renders it, and answers its own Python intersection methods exactly (the exact
+backend, :mod:`mi_bezier.exact`, built on first use).
 """
 
 from __future__ import annotations
@@ -15,11 +16,14 @@ import numpy as np
 
 import mitsuba as mi
 
-from . import _llvm
-from . import patch as patch_math
-from .bpt import BptError, load_bpt, parse_bpt
-from .intersect import ExactIntersector
-from .tessellation import default_max_error, tessellate
+from .. import _llvm
+from ..core import patch as patch_math
+from ..core import patches
+from ..core.bpt import load_bpt, parse_bpt
+from ..exact import ExactIntersector
+from ..mesh.tessellation import default_max_error, tessellate
+from . import records
+from .variants import is_instance, variant_class
 
 #: Properties the plugin reads itself; Mitsuba's ``Mesh`` base reads the rest of the shape's.
 _OWN_PROPERTIES = {"filename": str, "bpt": str, "control_points": None, "max_error": float}
@@ -63,7 +67,11 @@ class BezierShapeBase:
 
     ``mi.traverse`` exposes ``control_points`` (object space, ``(N, 4, 4, 3)``) as a
     differentiable parameter: updating it moves the vertices to the new surface at their
-    ``(u, v)`` (the triangle topology stays) and rebuilds the exact backend.
+    ``(u, v)`` (the triangle topology stays) and marks the exact backend for a rebuild.
+
+    From Python, ``ray_intersect_preliminary``, ``compute_surface_interaction``,
+    ``ray_intersect`` and ``ray_test`` are exact (subdivision + Newton on the patches, built
+    at the first call): ``pi.prim_index`` is the patch and ``pi.prim_uv`` its ``(u, v)``.
 
     Exactly one of ``filename``, ``bpt`` and ``control_points`` gives the patches. Like any
     Mitsuba shape it takes a nested ``bsdf``, an area ``emitter`` and ``interior`` /
@@ -89,8 +97,7 @@ class BezierShapeBase:
             max_error = default_max_error(world)
         elif not max_error > 0.0:
             raise ValueError(f"{self._where}: max_error must be positive, got {max_error}")
-        mesh, exact = _off_the_pool(lambda: (tessellate(world, max_error),
-                                             ExactIntersector(world)))
+        mesh = build_apart(lambda: tessellate(world, max_error))
 
         mi.Mesh.__init__(self, props.id() or "bezier", mesh.positions.shape[0], mesh.faces.shape[0],
                          props, True, True)
@@ -106,10 +113,12 @@ class BezierShapeBase:
         self.tessellation = mesh
         #: ``(F,)`` int32: the patch of each triangle.
         self.face_patch_index = mesh.face_patch_index
-        # Built now (tens of milliseconds), not at the first ray: the build evaluates arrays,
-        # which is not allowed once a symbolic loop (e.g. an integrator's) is being traced.
-        self._exact = exact
+        self._exact = None  # built at the first exact query (see exact_intersector)
+        #: Incremented whenever the control points change (exact structures built from them
+        #: are then stale).
+        self.generation = 0
         self._to_world = matrix
+        self._set_normal_scale()
         self._weld = None  # computed at the first control-point update
 
     # ---- Input ----
@@ -141,41 +150,68 @@ class BezierShapeBase:
             return load_bpt(resolved)
         if "bpt" in props:
             return parse_bpt(props["bpt"], f"{self._where}, parameter 'bpt'")
-        return validate_control_points(props["control_points"], self._where)
+        return patches.validate(props["control_points"], self._where)
 
     # ---- Exact backend (for Python callers and the exact integrators) ----
 
     def exact_intersector(self):
-        """The :class:`~mi_bezier.intersect.ExactIntersector` of the patches."""
+        """The :class:`~mi_bezier.exact.ExactIntersector` of the patches, built at the first
+        call (on a thread of its own, so a first call inside a symbolic loop or a loader's
+        thread pool works)."""
+        if self._exact is None:
+            world = self.control_points_world
+            self._exact = build_apart(lambda: ExactIntersector(world))
         return self._exact
+
+    def world_control_points(self, patch_index, active=True):
+        """The 16 world-space control points (``mi.Point3f``) of each lane's patch, gathered
+        from the differentiable ``control_points`` parameter."""
+        return patches.gather(mi.Point3f, self._control_points_param.array,
+                              mi.UInt32(patch_index), active, self._to_world)
+
+    def normal_scale_buffer(self):
+        """Each patch's :func:`~mi_bezier.core.patch.normal_scale` in world space
+        (``mi.Float``)."""
+        return self._normal_scale
+
+    def _set_normal_scale(self):
+        # Made with the control points, not at first use: a buffer first made inside a
+        # symbolic loop cannot be kept for later loops. (Scalar variants have no exact
+        # backend.)
+        scale = patch_math.normal_scale(self.control_points_world).astype(np.float32)
+        self._normal_scale = mi.Float(scale) if dr.is_jit_v(mi.Float) else None
 
     def ray_intersect_preliminary(self, ray, prim_index=0, active=True):
         """Exact nearest hit with the patches as a ``mi.PreliminaryIntersection3f``.
 
-        ``t`` is ``inf`` on a miss, ``prim_uv`` the patch's ``(u, v)``, ``prim_index`` the
-        patch; ``ray.maxt`` is respected. ``prim_index`` (of the upstream signature) is
-        ignored: all patches are searched.
+        ``pi.is_valid()`` on hits; ``t`` is ``inf`` on a miss, ``prim_uv`` the patch's
+        ``(u, v)``, ``prim_index`` the patch; ``ray.maxt`` is respected. ``prim_index`` (of the
+        upstream signature) is ignored: all patches are searched.
         """
-        return self.exact_intersector().preliminary_intersection(ray, active, shape=self)
+        hit = self.exact_intersector().intersect(ray, active)
+        return records.preliminary_intersection(hit, self)
+
+    def compute_surface_interaction(self, ray, pi, ray_flags=mi.RayFlags.All, active=True):
+        """The exact ``mi.SurfaceInteraction3f`` of a ``pi`` from
+        :meth:`ray_intersect_preliminary`, with the fields ``ray_flags`` asks for (see
+        :func:`mi_bezier.plugin.records.surface_interaction`)."""
+        return records.surface_interaction(self, ray, pi, ray_flags, active)
 
     def ray_intersect(self, ray, ray_flags=mi.RayFlags.All, active=True):
         """Exact nearest hit with the patches as a complete ``mi.SurfaceInteraction3f``.
 
         ``t, p, n, sh_frame, uv, dp_du, dp_dv, prim_index`` (the patch), ``shape``, ``wi``,
-        ``time`` and ``wavelengths`` are filled from the patch itself at the hit; ``n`` is
-        ``normalize(∂S/∂u × ∂S/∂v)`` in world space (negated by ``flip_normals``, the limit
-        normal at poles). Lanes without a hit are invalid (``t = inf``).
+        ``time`` and ``wavelengths`` are filled from the patch itself at the hit, as
+        ``ray_flags`` asks; ``n`` is ``normalize(∂S/∂u × ∂S/∂v)`` in world space (negated by
+        ``flip_normals``, the limit normal at poles). Lanes without a hit are invalid
+        (``t = inf``).
         """
-        exact = self.exact_intersector()
-        valid, t, uv, index = exact.intersect(ray, active)
-        si = dr.zeros(mi.SurfaceInteraction3f, dr.width(t))
-        exact.fill_surface_interaction(si, ray, t, uv, index, valid, self.has_flipped_normals())
-        si.shape = dr.select(valid, mi.ShapePtr(self), dr.zeros(mi.ShapePtr))
-        return si
+        pi = self.ray_intersect_preliminary(ray, 0, active)
+        return self.compute_surface_interaction(ray, pi, ray_flags, active)
 
     def ray_test(self, ray, active=True):
         """Whether each ray hits the patches before ``ray.maxt`` (exact; stops at any hit)."""
-        return self.exact_intersector().test(ray, active)
+        return mi.Bool(self.exact_intersector().test(ray, active))
 
     # ---- Differentiable control points ----
 
@@ -202,18 +238,20 @@ class BezierShapeBase:
         if dr.width(value) != self.control_points.size:
             raise ValueError(f"{self._where}: control_points must keep the shape "
                              f"{self.control_points.shape}")
-        detached = validate_control_points(np.array(dr.detach(value)), self._where)
+        detached = patches.validate(np.array(dr.detach(value)), self._where)
         M = self._to_world
         world = detached @ M[:3, :3].T + M[:3, 3]
         if self._weld is None:
             self._weld = _weld_sources(self.tessellation.positions)
-        positions, normals = _surface_at_vertices(value, M, self.tessellation, self._weld)
+        self.control_points, self.control_points_world = detached, world
+        self._exact = None  # rebuilt at the next exact query
+        self._set_normal_scale()
+        self.generation += 1
+        positions, normals = _surface_at_vertices(self, self.tessellation, self._weld)
         params = mi.traverse(self)
         params["vertex_positions"] = dr.ravel(positions)
         params["vertex_normals"] = dr.ravel(normals)
         params.update()
-        self.control_points, self.control_points_world = detached, world
-        self._exact = _off_the_pool(lambda: ExactIntersector(world))
 
     # ---- Mitsuba object protocol ----
 
@@ -223,15 +261,19 @@ class BezierShapeBase:
                 f"max_error={self.tessellation.max_error:.3g}]")
 
 
-def _off_the_pool(build):
+def build_apart(build):
     """Run ``build()`` on a thread of its own and return its result.
 
     Mitsuba's parallel scene loader constructs shapes inside tasks of Dr.Jit's thread pool.
     Launching Dr.Jit kernels from there crashed (a segmentation fault in ``dr.eval``,
     reproduced with 16 shapes in one scene), and serialising the builds with a lock
-    deadlocked the pool; a separate thread launches its kernels like any other client.
+    deadlocked the pool; a separate thread launches its kernels like any other client. The
+    same holds for a build requested while a symbolic loop is being recorded (an
+    integrator's first exact query): Dr.Jit records per thread, so the build's kernels run
+    at once on their own thread instead of entering the recording.
     """
-    if threading.current_thread() is threading.main_thread():
+    if threading.current_thread() is threading.main_thread() and \
+            not dr.flag(dr.JitFlag.SymbolicScope):
         return build()
     result = {}
 
@@ -261,21 +303,15 @@ def _weld_sources(positions):
     return first[inverse.reshape(-1)].astype(np.uint32)
 
 
-def _surface_at_vertices(control_points, to_world, tessellation, weld):
-    """World-space positions and normals (Dr.Jit, differentiable in ``control_points``, an
-    ``mi.TensorXf``) of the tessellation's vertices, evaluated at their ``(patch, u, v)``."""
-    flat = control_points.array
+def _surface_at_vertices(shape, tessellation, weld):
+    """World-space positions and normals (Dr.Jit, differentiable in the shape's
+    ``control_points`` parameter) of the tessellation's vertices, evaluated at their
+    ``(patch, u, v)``."""
     patch = mi.UInt32(tessellation.vertex_patch_index.astype(np.uint32))
-    u = mi.Float(tessellation.texcoords[:, 0])
-    v = mi.Float(tessellation.texcoords[:, 1])
-    P = []
-    for k in range(16):
-        p = [dr.gather(mi.Float, flat, patch * 48 + 3 * k + c) for c in range(3)]
-        P.append(mi.Point3f(*(sum(float(to_world[r, c]) * p[c] for c in range(3))
-                              + float(to_world[r, 3]) for r in range(3))))
-    S, S_u, S_v = patch_math.evaluate(P, u, v)
-    extent = tessellation.positions.max(0) - tessellation.positions.min(0)
-    n = patch_math.normal(P, u, v, S_u, S_v, scale=float(np.linalg.norm(extent)))
+    P = shape.world_control_points(patch)
+    scale = dr.gather(mi.Float, shape.normal_scale_buffer(), patch)
+    S, _, _, n = patches.surface(P, mi.Float(tessellation.texcoords[:, 0]),
+                                 mi.Float(tessellation.texcoords[:, 1]), scale)
     index = mi.UInt32(weld)
     return dr.gather(mi.Point3f, S, index), dr.gather(mi.Normal3f, mi.Normal3f(n), index)
 
@@ -304,57 +340,23 @@ def plain_mesh(tessellation, name: str = "mesh"):
     return mesh
 
 
-def validate_control_points(value, where: str = "bezier shape") -> np.ndarray:
-    """Control points from Python as a float64 ``(N, 4, 4, 3)`` array, checked.
-
-    Args:
-        value: an ``mi.TensorXf``, a numpy array or anything ``numpy.asarray`` takes.
-        where: what to name in error messages.
-
-    Raises:
-        ValueError: wrong shape, no patches, or non-finite values (naming the first bad patch).
-    """
-    try:
-        array = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{where}: control_points must be an array of numbers ({e})") from None
-    if array.ndim == 1 and array.size % 48 == 0:
-        array = array.reshape(-1, 4, 4, 3)
-    if array.ndim != 4 or array.shape[1:] != (4, 4, 3) or array.shape[0] == 0:
-        raise ValueError(f"{where}: control_points must have shape (N, 4, 4, 3) with N >= 1, "
-                         f"got {array.shape}")
-    finite = np.isfinite(array).reshape(array.shape[0], -1).all(axis=1)
-    if not finite.all():
-        bad = int(np.flatnonzero(~finite)[0])
-        raise ValueError(f"{where}: control_points of patch {bad} are not finite")
-    return array
-
-
-_classes = {}
-
-
 def shape_class():
     """The ``BezierShape`` class of the current variant (``mi.Mesh`` is per variant)."""
-    variant = mi.variant()
-    if variant not in _classes:
-        # nanobind types take a single base: copy the methods onto a subclass of mi.Mesh.
-        members = {k: v for k, v in vars(BezierShapeBase).items()
-                   if k not in ("__dict__", "__weakref__")}
-        _classes[variant] = type("BezierShape", (mi.Mesh,), members)
-    return _classes[variant]
+    return variant_class("BezierShape", BezierShapeBase, "Mesh")
 
 
-def register(variant=None) -> None:
-    """Register the ``bezier`` plugin in the current variant (nothing if none is set)."""
-    if mi.variant() is None:
-        return
+def is_bezier(shape) -> bool:
+    """Whether ``shape`` is a ``bezier`` shape (of any variant)."""
+    return is_instance(shape, BezierShapeBase)
+
+
+def register() -> None:
+    """Register the ``bezier`` shape plugin in the current variant."""
     # No LLVM check here: Mitsuba swallows exceptions of variant callbacks. The shape's
     # constructor checks, so loading a scene reports an unusable LLVM clearly.
     cls = shape_class()
     mi.register_shape("bezier", lambda props: cls(props))
-    from . import integrators
-    integrators.register()
 
 
-__all__ = ["BezierShapeBase", "BptError", "fill_mesh_buffers", "plain_mesh", "register",
-           "shape_class", "validate_control_points"]
+__all__ = ["BezierShapeBase", "fill_mesh_buffers", "is_bezier", "plain_mesh", "register",
+           "shape_class"]

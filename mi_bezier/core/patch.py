@@ -13,6 +13,11 @@ the CPU and the float32 kernels of any variant.
 from __future__ import annotations
 
 import drjit as dr
+import numpy as np
+
+#: Relative size below which ``|∂S/∂u × ∂S/∂v|`` counts as zero in :func:`normal` (times the
+#: square of the patch's :func:`normal_scale`).
+DEGENERATE_RELATIVE = 1e-10
 
 
 def bernstein(t):
@@ -89,8 +94,8 @@ def normal(P, u, v, S_u=None, S_v=None, scale=1.0):
         P: 16 control points, as in :func:`evaluate`.
         u, v: parameters.
         S_u, S_v: the first derivatives when already known (saves their evaluation).
-        scale: a length typical of the patch (for example its bounding-box diagonal), used to
-            decide when ``|S_u × S_v|`` counts as zero.
+        scale: the patch's :func:`normal_scale`, used to decide when ``|S_u × S_v|`` counts
+            as zero. Both backends pass the same value, so their pole normals agree.
 
     Returns:
         A unit three-vector of the type of ``P[0]``.
@@ -98,7 +103,7 @@ def normal(P, u, v, S_u=None, S_v=None, scale=1.0):
     if S_u is None or S_v is None:
         _, S_u, S_v = evaluate(P, u, v)
     N = dr.cross(S_u, S_v)
-    tiny = 1e-10 * scale * scale
+    tiny = DEGENERATE_RELATIVE * scale * scale
     degenerate = dr.squared_norm(N) <= tiny * tiny
 
     # ---- First-order limit towards the patch centre ----
@@ -117,3 +122,73 @@ def normal(P, u, v, S_u=None, S_v=None, scale=1.0):
     length = dr.norm(N)
     fallback = type(N)(0.0, 0.0, 1.0)
     return dr.select(length > 0.0, N / dr.maximum(length, 1e-30), fallback)
+
+
+def normal_scale(control_points) -> np.ndarray:
+    """The length :func:`normal` compares ``|∂S/∂u × ∂S/∂v|`` with: each patch's bounding-box
+    diagonal.
+
+    Args:
+        control_points: ``(N, 4, 4, 3)`` array.
+
+    Returns:
+        ``(N,)`` float64.
+    """
+    flat = np.asarray(control_points, dtype=np.float64).reshape(-1, 16, 3)
+    return np.linalg.norm(flat.max(1) - flat.min(1), axis=1)
+
+
+def split_curve(c0, c1, c2, c3):
+    """De Casteljau at ``t = 1/2``: the Bernstein coefficients of both halves of a cubic.
+
+    Works on any type with ``+`` and scalar ``*`` (Dr.Jit arrays, numpy arrays, floats).
+
+    Returns:
+        ``((c0, a0, b0, m), (m, b1, a2, c3))``: the halves over ``[0, 1/2]`` and ``[1/2, 1]``.
+    """
+    a0, a1, a2 = (c0 + c1) * 0.5, (c1 + c2) * 0.5, (c2 + c3) * 0.5
+    b0, b1 = (a0 + a1) * 0.5, (a1 + a2) * 0.5
+    m = (b0 + b1) * 0.5
+    return (c0, a0, b0, m), (m, b1, a2, c3)
+
+
+def split_net(P):
+    """De Casteljau split of a 4×4 net ``P[4*i + j]`` at ``u = v = 1/2``.
+
+    Returns:
+        ``children[s][t]``: the 16 points of the child over the ``s``-th half in ``u`` and the
+        ``t``-th half in ``v``.
+    """
+    rows = [split_curve(*P[4 * i:4 * i + 4]) for i in range(4)]         # rows[i][t]: along v
+    children = [[[None] * 16 for _ in range(2)] for _ in range(2)]
+    for t in range(2):
+        for j in range(4):
+            halves = split_curve(*(rows[i][t][j] for i in range(4)))     # along u
+            for s in range(2):
+                for i in range(4):
+                    children[s][t][4 * i + j] = halves[s][i]
+    return children
+
+
+def restrict_curve(c0, c1, c2, c3, a, b):
+    """Bernstein coefficients of a cubic restricted to ``[a, b]`` (its blossom values
+    ``f(a,a,a), f(a,a,b), f(a,b,b), f(b,b,b)``, by de Casteljau at ``a`` and at ``b``)."""
+    def lerp(x, y, t):
+        return dr.fma(t, y - x, x)
+    a0, a1, a2 = lerp(c0, c1, a), lerp(c1, c2, a), lerp(c2, c3, a)
+    aa0, aa1 = lerp(a0, a1, a), lerp(a1, a2, a)
+    b0, b1, b2 = lerp(c0, c1, b), lerp(c1, c2, b), lerp(c2, c3, b)
+    bb0, bb1 = lerp(b0, b1, b), lerp(b1, b2, b)
+    return lerp(aa0, aa1, a), lerp(aa0, aa1, b), lerp(bb0, bb1, a), lerp(bb0, bb1, b)
+
+
+def restrict_net(P, a_u, b_u, a_v, b_v):
+    """Control points of the sub-patch ``[a_u, b_u] × [a_v, b_v]`` of the net ``P[4*i + j]``."""
+    q = list(P)
+    for i in range(4):                  # along v, each row
+        q[4 * i:4 * i + 4] = restrict_curve(*q[4 * i:4 * i + 4], a_v, b_v)
+    for j in range(4):                  # along u, each column
+        column = restrict_curve(q[j], q[4 + j], q[8 + j], q[12 + j], a_u, b_u)
+        for i in range(4):
+            q[4 * i + j] = column[i]
+    return q

@@ -1,0 +1,10 @@
+"""The exact backend: subdivision + Newton ray × patch intersection.
+
+:mod:`~mi_bezier.exact.build` lays the patches out in a box tree (numpy),
+:mod:`~mi_bezier.exact.kernel` traverses it in one Dr.Jit loop, and
+:class:`~mi_bezier.exact.intersector.ExactIntersector` ties the two together.
+"""
+
+from .intersector import ExactIntersector
+
+__all__ = ["ExactIntersector"]

@@ -1,0 +1,148 @@
+"""The exact intersector: a built tree, its per-backend buffers, and the traversal entry points.
+
+:class:`ExactIntersector` is what the Mitsuba glue (:mod:`mi_bezier.plugin`) holds per shape.
+It takes rays as any object with Dr.Jit ``o``, ``d`` and ``maxt`` fields (``mi.Ray3f`` is one)
+and answers in the detached Dr.Jit types of the rays' backend; packing the answers into Mitsuba
+records is the glue's job.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+
+from ..core import patches
+from .build import DEFAULT_LEAF_FLATNESS, DEFAULT_MAX_DEPTH, build_tree
+from .kernel import Buffers, trace
+
+
+class ExactIntersector:
+    """Subdivision + Newton intersection of rays with bicubic Bézier patches.
+
+    Construction builds the tree in numpy (float64 bounds, float32 storage); its buffers are
+    uploaded to a Dr.Jit backend the first time a method runs there (or by :meth:`prepare`).
+
+    Args:
+        control_points: ``(N, 4, 4, 3)`` world-space control points ``P[i][j]``.
+        leaf_flatness: leaf criterion, see :data:`~mi_bezier.exact.build.DEFAULT_LEAF_FLATNESS`.
+        max_depth: deepest subdivision level.
+
+    Attributes:
+        control_points: the ``(N, 4, 4, 3)`` float64 input.
+        tree: the :class:`~mi_bezier.exact.build.Tree`.
+        bbox_min, bbox_max: ``(3,)`` float64 bounds of all control points.
+    """
+
+    def __init__(self, control_points, leaf_flatness: float = DEFAULT_LEAF_FLATNESS,
+                 max_depth: int = DEFAULT_MAX_DEPTH):
+        self.control_points = patches.validate(control_points)
+        self.tree = build_tree(self.control_points, leaf_flatness, max_depth)
+        pts = self.control_points.reshape(-1, 3)
+        self.bbox_min, self.bbox_max = pts.min(0), pts.max(0)
+        self._buffers = {}
+
+    # ---- Sizes ----
+
+    @property
+    def hierarchy(self):
+        """The :class:`~mi_bezier.core.subdivision.Hierarchy` of the leaves."""
+        return self.tree.hierarchy
+
+    @property
+    def leaf_count(self) -> int:
+        return self.tree.leaf_count
+
+    @property
+    def node_count(self) -> int:
+        return self.tree.node_count
+
+    @property
+    def stack_size(self) -> int:
+        """Entries of the per-lane traversal stack."""
+        return self.tree.stack_size
+
+    @property
+    def memory_bytes(self) -> int:
+        """Bytes of the device buffers (tree, leaves, patches)."""
+        return self.tree.memory_bytes
+
+    # ---- Queries ----
+
+    def intersect(self, ray, active=True, stats=None):
+        """Nearest hit of each ray with the patches (pure: no side effects).
+
+        Args:
+            ray: rays with Dr.Jit fields ``o``, ``d`` and ``maxt`` (e.g. ``mi.Ray3f``), world
+                space; ``maxt`` bounds the search. Rays with a zero or non-finite direction or
+                origin miss.
+            active: lane mask.
+            stats: ``None``, or a dict that receives per-ray traversal counts, one ``UInt32``
+                per name of :data:`~mi_bezier.exact.kernel.STATISTICS` (where the time goes).
+
+        Returns:
+            ``(valid, t, uv, patch_index)`` in the detached types of the rays' backend:
+            ``Bool``; ``Float`` distance in units of ``ray.d`` (``inf`` where not valid);
+            ``Array2f`` the patch parameters in ``[0, 1]²``; ``UInt32`` the patch. Invalid
+            lanes have ``uv = 0``, index 0.
+        """
+        B, o, d, maxt, active = self._inputs(ray, active)
+        valid, t, u, v, index = trace(B, o, d, maxt, active, False, stats)
+        return valid, t, B.types.Array2f(u, v), index
+
+    def test(self, ray, active=True):
+        """Whether each ray hits any patch in ``(0, ray.maxt)``; stops at the first hit.
+
+        Returns:
+            ``Bool`` of the rays' backend.
+        """
+        B, o, d, maxt, active = self._inputs(ray, active)
+        return trace(B, o, d, maxt, active, True)[0]
+
+    def surface(self, uv, patch_index, active=True):
+        """Geometry on the patches at ``(u, v)`` (float32 control points).
+
+        Args:
+            uv: Dr.Jit ``Array2f`` of patch parameters (clamped to ``[0, 1]²``).
+            patch_index: Dr.Jit ``UInt32``.
+            active: lane mask.
+
+        Returns:
+            A dict with ``p`` (``S(u, v)``), ``n`` (unit ``normalize(∂S/∂u × ∂S/∂v)``, the
+            limit normal at poles, never NaN), ``dp_du`` and ``dp_dv``, detached types of the
+            backend of ``uv``.
+        """
+        B = self.buffers(dr.backend_v(uv))
+        T = B.types
+        active = T.Bool(dr.detach(active)) | dr.zeros(T.Bool, dr.width(uv))
+        index = dr.select(active, T.UInt32(dr.detach(patch_index)), 0)
+        P = patches.gather(T.Array3f, B.patch_cp, index, active)
+        scale = dr.gather(T.Float, B.patch_scale, index, active)
+        S, S_u, S_v, n = patches.surface(P, T.Float(dr.detach(uv.x)), T.Float(dr.detach(uv.y)),
+                                         scale)
+        return dict(p=S, n=n, dp_du=S_u, dp_dv=S_v)
+
+    # ---- Buffers ----
+
+    def buffers(self, backend) -> Buffers:
+        """The tree uploaded to ``backend`` (a ``dr.JitBackend``), uploaded now if needed."""
+        if backend not in (dr.JitBackend.LLVM, dr.JitBackend.CUDA):
+            raise NotImplementedError(
+                "the exact intersection is a vectorized Dr.Jit kernel: it needs JIT arrays "
+                "(an llvm_* or cuda_* Mitsuba variant)")
+        if backend not in self._buffers:
+            self._buffers[backend] = Buffers(self.tree, backend)
+        return self._buffers[backend]
+
+    def prepare(self, backend=dr.JitBackend.LLVM):
+        """Upload the buffers to ``backend`` now (else at the first trace there)."""
+        self.buffers(backend)
+        return self
+
+    def _inputs(self, ray, active):
+        backend = dr.backend_v(ray.o)
+        B = self.buffers(backend)
+        T = B.types
+        return (B, T.Array3f(dr.detach(ray.o)), T.Array3f(dr.detach(ray.d)),
+                T.Float(dr.detach(ray.maxt)), T.Bool(dr.detach(active)))
+
+
+__all__ = ["ExactIntersector"]

@@ -1,0 +1,800 @@
+"""The exact ray × patch traversal kernel: one symbolic Dr.Jit loop over all rays.
+
+It reads the arrays of a :class:`~mi_bezier.exact.build.Tree` (flat leaves in a 4-wide box
+tree) uploaded to one backend (:class:`Buffers`), and works on detached ``drjit.llvm`` or
+``drjit.cuda`` types only; it imports nothing from Mitsuba.
+
+- boxes are visited nearest first: a per-lane stack in local memory, the hit children of a node
+  sorted by entry distance; a box farther than the best hit so far is skipped. A node is one
+  64-byte line: its children's boxes quantized to 8 bits on the node's own grid
+  (:func:`~mi_bezier.exact.build._quantize_nodes`, decoded conservatively), and the four references;
+- a leaf is first tested against its padded oriented box (:func:`_obb_keep`, 12 floats) in
+  the descent, so that most leaves whose hull misses the ray cost a descent step, not a leaf
+  step;
+- the loop is "while-while": lanes descend through inner nodes until each holds a leaf, then
+  the costly leaf step runs with most lanes busy;
+- at a leaf, the ray is written as two planes (normals ``n1, n2`` from the direction only; the
+  origin enters through the offsets). The leaf's 16 control points, projected onto the ray
+  frame ``(n1, n2, d)``, give a 2D bicubic ``F(u, v)`` whose zero is the hit and whose third
+  coordinate is ``t``. The projected control points' bounding rectangle culls the leaf when it
+  cannot contain the ray (convex hull), and so do two slabs normal to the leaf's own mean
+  ``u`` and ``v`` directions (:func:`_separated`: the rectangle is loose for a leaf seen
+  edge-on, and those near-silhouette misses were most of the splits below). Newton starts
+  from the intersection with the leaf's two corner triangles and runs damped steps (a few on
+  every lane, then per lane until the step is below float32 rounding, at most
+  :data:`NEWTON_STEPS`); a root is accepted when ``|F|`` is below a tolerance, its
+  ``(u, v)`` lies in the leaf up to a margin (generous inside a patch, where the polynomial
+  beyond a leaf's edge *is* its neighbour; tiny at the patch's own border, so a ray at a
+  shared edge finds one side) and ``0 < t < t_best``;
+- uniqueness: an interval bound on ``det(F_u, F_v)`` over the leaf proves that the ray meets it
+  at most once; at a pole (an edge collapsed to a point) the collapsed edge's factor is taken
+  out of the derivative across it first (:func:`_unique_root_pole`), as that test could never
+  succeed there. Where it cannot (grazing rays, silhouettes, folds), the leaf is split
+  on the fly into four sub-rectangles (de Casteljau on the projected points), down to
+  :data:`MAX_SUB_DEPTH` levels, so the nearest of several roots is found. Children whose hull
+  misses the ray are dropped at the split; the others are pushed nearest on top. After a leaf
+  step, stack entries that its hit culled are dropped in a tight loop
+  (:func:`_skip_culled`), not one descent iteration each.
+
+Performance notes (LLVM backend): min/max are compare-and-select (:func:`_fmin`), one
+instruction where ``dr.minimum`` is several. The 4-wide gathers (``dr.gather(Array4f, ...)``)
+compile to four hardware gathers each: Dr.Jit emits packet loads only from a 64-byte aligned
+source, and ``Type(numpy_array)`` maps numpy's memory as it is; 64-byte aligned buffers
+(packet loads plus transposes) measured 3-5 % slower.
+
+:func:`trace` is pure (gathers only, no scatter), so it can become a native shape
+intersection.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+
+import drjit as dr
+
+from ..core import patch as patch_math
+from .build import EMPTY, LEAF_BIT, LEAF_MASK, MAX_SUB_DEPTH, SUB_BIT, DEVICE_ARRAYS, Tree
+
+#: Newton steps per leaf (quadratic convergence from a start inside a flat leaf).
+NEWTON_STEPS = 6
+#: Steps that always run; later ones stop per lane once a step is below ``NEWTON_CONVERGED``
+#: (in sub-leaf parameter units, about one float32 ulp of 1).
+NEWTON_FIXED_STEPS = 3
+NEWTON_CONVERGED = 1e-7
+#: Accepted overshoot of a root past a leaf edge inside the patch (leaf-local units).
+INTERIOR_MARGIN = 0.05
+#: Accepted overshoot past the patch's own border (leaf-local units): wide enough for float32
+#: rounding so that a ray aimed at a shared edge finds one of the two patches, narrow enough
+#: not to widen open borders visibly.
+BORDER_MARGIN = 1e-4
+#: Residual tolerance: relative to the leaf diagonal, plus float32 rounding of the projection.
+RESIDUAL_RELATIVE = 4e-6
+RESIDUAL_ROUNDING = 1e-6
+
+#: Per-ray traversal counts that :func:`trace` can report: descent iterations, inner nodes
+#: visited, leaf steps, leaf steps that ran Newton (the hull test left a candidate), and leaf
+#: steps that split the leaf because one root could not be proven (the fallback).
+STATISTICS = ("steps", "nodes", "leaves", "newton", "splits")
+
+
+class Types:
+    """The detached JIT types of one backend (``drjit.llvm`` or ``drjit.cuda``).
+
+    Args:
+        backend: a ``dr.JitBackend``.
+    """
+
+    def __init__(self, backend):
+        module = importlib.import_module(
+            "drjit.llvm" if backend == dr.JitBackend.LLVM else "drjit.cuda")
+        self.backend = backend
+        self.Float, self.UInt32, self.Bool = module.Float, module.UInt32, module.Bool
+        self.Array2f, self.Array3f = module.Array2f, module.Array3f
+        self.Array4f, self.Array4u = module.Array4f, module.Array4u
+        self.UInt64 = module.UInt64
+
+
+class Buffers:
+    """A :class:`~mi_bezier.exact.build.Tree` uploaded to one backend.
+
+    (The numpy arrays are mapped as they are: copying them into memory Dr.Jit allocated
+    itself, which makes its gathers packet loads, measured no faster and needs a scatter,
+    which is not allowed when the buffers are first uploaded inside a symbolic loop.)
+
+    Args:
+        tree: the :class:`~mi_bezier.exact.build.Tree`.
+        backend: a ``dr.JitBackend``.
+    """
+
+    def __init__(self, tree: Tree, backend):
+        T = self.types = Types(backend)
+        for name in DEVICE_ARRAYS:
+            array = getattr(tree, name)
+            setattr(self, name, (T.UInt32 if array.dtype.kind == "u" else T.Float)(array))
+        self.root = tree.root
+        self.stack_size = tree.stack_size
+
+
+@dataclass
+class RayFrame:
+    """Rays prepared for the traversal: unit direction ``d``, the two plane normals ``n1``,
+    ``n2`` orthogonal to it, safe reciprocals ``inv_d`` for the slab tests and ``o_scale``,
+    the magnitude of the origin (for rounding margins)."""
+
+    o: object
+    d: object
+    n1: object
+    n2: object
+    inv_d: object
+    o_scale: object
+
+
+@dataclass
+class Hit:
+    """The best hit so far: distance ``t`` along the unit direction, patch parameters
+    ``(u, v)`` and the ``patch``."""
+
+    t: object
+    u: object
+    v: object
+    patch: object
+
+
+@dataclass
+class Net:
+    """A (sub-)leaf's 16 control points in the ray frame: ``x``, ``y`` across the ray (the
+    two planes), ``z`` along it."""
+
+    x: list
+    y: list
+    z: list
+
+    def bounds(self):
+        """``(x_lo, x_hi, y_lo, y_hi, z_lo, z_hi)``."""
+        out = []
+        for c in (self.x, self.y, self.z):
+            lo = hi = c[0]
+            for value in c[1:]:
+                lo, hi = _fmin(lo, value), _fmax(hi, value)
+            out += [lo, hi]
+        return tuple(out)
+
+
+@dataclass
+class LeafCell:
+    """A leaf's parameter square in its patch: lower corner ``(u0, v0)`` and side."""
+
+    u0: object
+    v0: object
+    size: object
+
+
+@dataclass
+class SubRect:
+    """A sub-rectangle of a leaf split during traversal, in leaf-local parameters."""
+
+    depth: object
+    a_u: object
+    a_v: object
+    side: object
+
+
+def trace(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats=None):
+    """Nearest (or any) hit of rays with the patches of ``B``.
+
+    Args:
+        B: the uploaded tree.
+        o, d: origins and directions (``Array3f`` of ``B``'s backend, detached).
+        maxt: largest accepted distance, in units of ``d``.
+        active: lane mask.
+        any_hit: stop at the first hit found (shadow rays).
+        stats: ``None``, or a dict that receives per-ray counts, one ``UInt32`` array for each
+            name of :data:`STATISTICS`.
+
+    Returns:
+        ``(valid, t, u, v, patch)``: ``t`` in units of ``d`` (``inf`` where not valid),
+        invalid lanes have ``u = v = 0`` and patch 0.
+    """
+    T = B.types
+    width = dr.width((o, d, maxt, active))
+    o, d = dr.zeros(T.Array3f, width) + o, dr.zeros(T.Array3f, width) + d
+    maxt, active = dr.zeros(T.Float, width) + maxt, active | dr.zeros(T.Bool, width)
+
+    length = dr.norm(d)
+    finite = dr.isfinite(o.x) & dr.isfinite(o.y) & dr.isfinite(o.z) & dr.isfinite(length)
+    active &= finite & (length > 0.0) & ~(maxt <= 0.0) & ~dr.isnan(maxt)
+    length = dr.select(active, length, 1.0)
+    dn = dr.select(active, d / length, T.Array3f(0, 0, 1))
+    o = dr.select(active, o, 0.0)
+    n1, n2 = _orthonormal_basis(dn, T)
+    # Safe reciprocal for the slab tests: no 0 · inf = NaN.
+    tiny = 1e-30
+    inv_d = dr.rcp(dr.select(dr.abs(dn) < tiny, dr.copysign(tiny, dn), dn))
+    ray = RayFrame(o=o, d=dn, n1=n1, n2=n2, inv_d=inv_d, o_scale=dr.max(dr.abs(o)))
+    t_max = dr.select(active, dr.minimum(maxt * length, dr.largest(T.Float)), 0.0)
+
+    valid, hit = _traverse(B, ray, t_max, active, any_hit, stats)
+    return (valid, dr.select(valid, hit.t / length, dr.inf), dr.select(valid, hit.u, 0.0),
+            dr.select(valid, hit.v, 0.0), dr.select(valid, hit.patch, 0))
+
+
+@dr.syntax
+def _traverse(B, ray, t_max, active, any_hit, stats=None):
+    """The symbolic traversal loop over rays in the :class:`RayFrame` ``ray``; returns
+    ``(valid, hit)``, ``hit.t`` along the unit direction.
+
+    A stack entry is a child reference, its entry distance, and for leaves a sub-rectangle
+    code (see :func:`_sub_rect`; 0 is the whole leaf).
+    """
+    T = B.types
+    width = dr.width(active)
+    # One 64-bit entry per push: reference (low half) and entry distance (high half).
+    stack = dr.alloc_local(T.UInt64, B.stack_size)
+    stack_sub = dr.alloc_local(T.UInt32, B.stack_size)
+    sp = dr.zeros(T.UInt32, width)
+    cur = dr.full(T.UInt32, B.root, width)
+    cur_t = dr.zeros(T.Float, width)
+    cur_sub = dr.zeros(T.UInt32, width)
+    passed = dr.zeros(T.Bool, width)
+    hit = Hit(t=T.Float(t_max), u=dr.zeros(T.Float, width), v=dr.zeros(T.Float, width),
+              patch=dr.zeros(T.UInt32, width))
+    done = ~active
+    # Traversal statistics (only traced when asked for; see STATISTICS).
+    n_steps, n_nodes, n_leaves, n_newton, n_splits = (dr.zeros(T.UInt32, width)
+                                                      for _ in STATISTICS)
+    one, zero = T.UInt32(1), T.UInt32(0)
+
+    # While-while traversal: descend through inner nodes until every lane holds a leaf (or
+    # is done), then run the costly leaf step with most lanes busy.
+    while dr.hint(~done, max_iterations=-1, label="bezier_traverse"):
+        # ---- Descend to the next leaf that is not culled ----
+        # A leaf is kept only once its oriented box passed (:func:`_obb_keep`), so most
+        # culled leaves cost a cheap descent step instead of a leaf step.
+        searching = ~done & (~passed | (cur_t > hit.t))
+        while dr.hint(searching, max_iterations=-1, label="bezier_descend"):
+            proceed = dr.zeros(T.Bool, width)
+            if stats is not None:
+                n_steps += 1
+            if (cur_t <= hit.t) & ((cur & LEAF_BIT) == 0):
+                cur, cur_t, sp, proceed = _visit_node(B, cur, ray, hit.t, stack, sp)
+                cur_sub = dr.zeros(T.UInt32, width)
+                if stats is not None:
+                    n_nodes += 1
+            # A leaf fresh from the node visit, or popped in the last step.
+            if ((cur & LEAF_BIT) != 0) & (cur_t <= hit.t) & ~passed:
+                passed = _obb_keep(B, cur & LEAF_MASK, ray, hit.t)
+                proceed = passed
+            if ~proceed:
+                passed = dr.zeros(T.Bool, width)
+                sp, cur, cur_t, cur_sub, done = _pop_next(T, stack, stack_sub, sp, cur, cur_t,
+                                                          cur_sub, done)
+            searching = ~done & (~passed | (cur_t > hit.t))
+
+        # ---- Leaf step ----
+        if ~done:
+            hit, sp, candidate, split = _visit_leaf(B, cur & LEAF_MASK, cur_sub, cur_t, ray,
+                                                    hit, stack, stack_sub, sp)
+            if stats is not None:
+                n_leaves += 1
+                n_newton += dr.select(candidate, one, zero)
+                n_splits += dr.select(split, one, zero)
+            sp = _skip_culled(T, stack, sp, hit.t)
+            passed = dr.zeros(T.Bool, width)
+            sp, cur, cur_t, cur_sub, done = _pop_next(T, stack, stack_sub, sp, cur, cur_t,
+                                                      cur_sub, done)
+        if any_hit:
+            done |= hit.t < t_max
+
+    if stats is not None:
+        stats.update(zip(STATISTICS, (n_steps, n_nodes, n_leaves, n_newton, n_splits)))
+    # A hit lowers hit.t (roots are accepted only below it), so no flag is carried.
+    return hit.t < t_max, hit
+
+
+def _fmin(a, b):
+    """``min(a, b)`` as compare and select: one ``vminps`` on x86, where ``dr.minimum``
+    (IEEE ``minimum``, NaN- and signed-zero-exact) costs several instructions. The kernel's
+    operands are never NaN."""
+    return dr.select(a < b, a, b)
+
+
+def _fmax(a, b):
+    """``max(a, b)``, see :func:`_fmin`."""
+    return dr.select(a > b, a, b)
+
+
+def _pack(T, ref, t):
+    """A stack entry: ``ref`` in the low 32 bits, the bits of ``t`` in the high ones."""
+    return T.UInt64(ref) | (T.UInt64(dr.reinterpret_array(T.UInt32, t)) << 32)
+
+
+def _top_culled(T, stack, sp, t_best):
+    """Whether the stack's top entry lies beyond ``t_best`` (false on an empty stack).
+
+    Entry distances are non-negative floats, whose bit patterns order like the floats."""
+    entry = stack[dr.select(sp > 0, sp - 1, 0)]
+    bound = T.UInt32(dr.reinterpret_array(T.UInt32, t_best))
+    return (sp > 0) & (T.UInt32(entry >> 32) > bound)
+
+
+@dr.syntax
+def _skip_culled(T, stack, sp, t_best):
+    """Drop the top entries that a new best hit has culled: a tight loop, where each dropped
+    entry would otherwise cost a whole iteration of the descent."""
+    culled = _top_culled(T, stack, sp, t_best)
+    while dr.hint(culled, max_iterations=-1, label="bezier_skip"):
+        sp -= 1
+        culled = _top_culled(T, stack, sp, t_best)
+    return sp
+
+
+@dr.syntax
+def _pop_next(T, stack, stack_sub, sp, cur, cur_t, cur_sub, done):
+    """Pop the next entry into ``(cur, cur_t, cur_sub)``, or finish the lane when the stack
+    is empty; returns ``(sp, cur, cur_t, cur_sub, done)``."""
+    if sp > 0:
+        sp -= 1
+        cur, cur_t, cur_sub = _pop(T, stack, stack_sub, sp)
+    else:
+        done |= True
+    return sp, cur, cur_t, cur_sub, done
+
+
+def _pop(T, stack, stack_sub, sp):
+    """Entry ``sp`` of the stack: ``(ref, t, sub)``."""
+    entry = stack[sp]
+    ref = T.UInt32(entry & 0xFFFFFFFF)
+    t = dr.reinterpret_array(T.Float, T.UInt32(entry >> 32))
+    sub = dr.select((ref & SUB_BIT) != 0, stack_sub[sp], 0)
+    return ref, t, sub
+
+
+def _visit_node(B, node, ray, t_best, stack, sp):
+    """Slab-test the four children of ``node``; push the far ones, return the nearest."""
+    T = B.types
+    o, inv_d = ray.o, ray.inv_d
+    W0, W1, W2, refs = (dr.gather(T.Array4u, B.node_q, node * 4 + k) for k in range(4))
+    f = lambda w: dr.reinterpret_array(T.Float, w)                  # noqa: E731
+    org = (f(W0.x), f(W0.y), f(W0.z))
+    scl = (f(W0.w), f(W1.x), f(W1.y))
+    q_lo, q_hi = (W1.z, W1.w, W2.x), (W2.y, W2.z, W2.w)
+
+    def decode(k, q):
+        return T.Array4f(*(dr.fma(T.Float((q >> (8 * c)) & 0xFF), scl[k], org[k])
+                           for c in range(4)))
+    lo_x, lo_y, lo_z = (decode(k, q_lo[k]) for k in range(3))
+    hi_x, hi_y, hi_z = (decode(k, q_hi[k]) for k in range(3))
+    t0x, t1x = (lo_x - o.x) * inv_d.x, (hi_x - o.x) * inv_d.x
+    t0y, t1y = (lo_y - o.y) * inv_d.y, (hi_y - o.y) * inv_d.y
+    t0z, t1z = (lo_z - o.z) * inv_d.z, (hi_z - o.z) * inv_d.z
+    near = _fmax(_fmax(_fmin(t0x, t1x), _fmin(t0y, t1y)),
+                      _fmax(_fmin(t0z, t1z), 0.0))
+    far = _fmin(_fmin(_fmax(t0x, t1x), _fmax(t0y, t1y)),
+                     _fmax(t0z, t1z))
+    # Conservative: a rounding in the slab test must never drop a box the ray touches.
+    far = _fmin(far * (1.0 + 4.8e-7), t_best)
+    keys, ids = [], []
+    for c in range(4):
+        h = (near[c] <= far[c]) & (refs[c] != EMPTY)
+        keys.append(dr.select(h, near[c], dr.inf))
+        ids.append(refs[c])
+
+    _sort4(keys, ids)      # the four children by entry distance
+
+    for c in (3, 2, 1):
+        stack[sp] = _pack(T, ids[c], keys[c])
+        sp = sp + dr.select(keys[c] < dr.inf, T.UInt32(1), T.UInt32(0))
+    return ids[0], keys[0], sp, keys[0] < dr.inf
+
+
+def _obb_keep(B, leaf, ray, t_best):
+    """Whether the ray meets the leaf's padded oriented box (:func:`_leaf_obbs`) within
+    ``[0, t_best]``: 16 floats instead of the leaf's 48 and a slab test instead of the
+    projection. The runtime margin covers float32 rounding of the dot products."""
+    T = B.types
+    o, dn = ray.o, ray.d
+    A1, A2, H = (dr.gather(T.Array4f, B.leaf_obb, leaf * 3 + k) for k in range(3))
+    a1, a2 = T.Array3f(A1.x, A1.y, A1.z), T.Array3f(A2.x, A2.y, A2.z)
+    axes = (a1, a2, dr.cross(a1, a2))
+    bounds = ((A1.w, H.x), (A2.w, H.y), (H.z, H.w))
+    margin = 4e-6 * ray.o_scale
+    tiny = 1e-30
+    near, far = T.Float(0.0), T.Float(t_best)
+    for a, (lo, hi) in zip(axes, bounds):
+        p = dr.fma(a.x, o.x, dr.fma(a.y, o.y, a.z * o.z))
+        q = dr.fma(a.x, dn.x, dr.fma(a.y, dn.y, a.z * dn.z))
+        inv = dr.rcp(dr.select(dr.abs(q) < tiny, dr.copysign(tiny, q), q))
+        t0 = (lo - margin - p) * inv
+        t1 = (hi + margin - p) * inv
+        near = _fmax(near, _fmin(t0, t1))
+        far = _fmin(far, _fmax(t0, t1))
+    return near <= far * (1.0 + 4.8e-7)
+
+
+def _visit_leaf(B, leaf, sub, entry_t, ray, hit, stack, stack_sub, sp):
+    """Newton on one leaf (or a sub-rectangle of it).
+
+    Returns ``(hit, sp, candidate, split)``: the updated best hit and stack, whether Newton ran
+    (the hull test left a candidate) and whether the leaf was split.
+
+    A (sub-)leaf where the ray might meet the surface more than once (the projected Jacobian
+    cannot be shown to keep its sign) is split into four, pushed on the stack, unless it is
+    at :data:`MAX_SUB_DEPTH`; a root found there still counts (it is a true root) and bounds
+    the search in the children.
+    """
+    T = B.types
+    X = [dr.gather(T.Array4f, B.leaf_cp, leaf * 12 + k) for k in range(12)]
+    q = Net([], [], [])
+    for m in range(16):
+        r = T.Array3f(X[m // 4][m % 4], X[4 + m // 4][m % 4], X[8 + m // 4][m % 4]) - ray.o
+        q.x.append(dr.fma(r.x, ray.n1.x, dr.fma(r.y, ray.n1.y, r.z * ray.n1.z)))
+        q.y.append(dr.fma(r.x, ray.n2.x, dr.fma(r.y, ray.n2.y, r.z * ray.n2.z)))
+        q.z.append(dr.fma(r.x, ray.d.x, dr.fma(r.y, ray.d.y, r.z * ray.d.z)))
+    rect = _sub_rect(sub, T)
+    q = _restrict(q, sub != 0, rect)
+
+    # ---- Cull: the convex hull of the projected control points must contain the ray ----
+    x_lo, x_hi, y_lo, y_hi, z_lo, z_hi = q.bounds()
+    header = dr.gather(T.Array4f, B.leaf_header, leaf)
+    cell = LeafCell(u0=header.x, v0=header.y, size=header.z)
+    tol = RESIDUAL_RELATIVE * header.w + RESIDUAL_ROUNDING * (ray.o_scale + _fmax(
+        dr.abs(z_lo), dr.abs(z_hi)))
+    candidate = (x_lo <= tol) & (x_hi >= -tol) & (y_lo <= tol) & (y_hi >= -tol) & \
+        (z_hi > 0.0) & (z_lo <= hit.t)
+    candidate &= ~_separated(q.x, q.y, tol)
+    found, t, ul, vl, unique = _solve_candidates(T, candidate, q, tol, hit.t, cell, rect)
+    hit = Hit(t=dr.select(found, t, hit.t),
+              u=dr.select(found, dr.clip(dr.fma(ul, cell.size, cell.u0), 0.0, 1.0), hit.u),
+              v=dr.select(found, dr.clip(dr.fma(vl, cell.size, cell.v0), 0.0, 1.0), hit.v),
+              patch=dr.select(found, dr.gather(T.UInt32, B.leaf_patch, leaf), hit.patch))
+
+    # ---- Undecided: split into four sub-rectangles ----
+    split = candidate & ~unique & (rect.depth < MAX_SUB_DEPTH) & (z_lo <= hit.t)
+    sp = _push_children(T, split, leaf, sub, rect, q, tol, entry_t, hit.t, stack, stack_sub,
+                        sp)
+    return hit, sp, candidate, split
+
+
+@dr.syntax
+def _solve_candidates(T, candidate, q, tol, t_best, cell, rect):
+    """Newton and the uniqueness test, only where the hull test left a candidate.
+
+    Returns ``(found, t, ul, vl, unique)``: the root's distance and leaf-local parameters.
+    """
+    width = dr.width(candidate)
+    found = dr.zeros(T.Bool, width)
+    unique = dr.full(T.Bool, True, width)
+    t, ul, vl = dr.zeros(T.Float, width), dr.zeros(T.Float, width), dr.zeros(T.Float, width)
+    if candidate:
+        found, t, ul, vl, unique = _solve(T, candidate, q, tol, t_best, cell, rect)
+    return found, t, ul, vl, unique
+
+
+def _solve(T, candidate, q, tol, t_best, cell, rect):
+    """See :func:`_solve_candidates`."""
+    qx, qy = q.x, q.y
+    unique = _unique_root(qx, qy)
+
+    # ---- Start: the ray's intersection with the corners' two triangles ----
+    u, v = _triangle_start(qx[0], qy[0], qx[12], qy[12], qx[3], qy[3], qx[15], qy[15])
+
+    # ---- Newton on F(u, v) = (<S - o, n1>, <S - o, n2>) ----
+    # The first steps run on every lane; the rest only while some lane still moves.
+    for _ in range(NEWTON_FIXED_STEPS):
+        u, v, step = _newton_step(qx, qy, u, v)
+    u, v = _newton_finish(T, qx, qy, u, v, step)
+
+    # ---- Accept: residual, parameter rectangle (with margins), t range ----
+    Fx, Fy, t = _eval_final(qx, qy, q.z, u, v)
+    a_u, a_v, side = rect.a_u, rect.a_v, rect.side
+    ul, vl = dr.fma(u, side, a_u), dr.fma(v, side, a_v)       # leaf-local parameters
+    margin = INTERIOR_MARGIN * side
+    u_lo = dr.select(cell.u0 == 0.0, -BORDER_MARGIN, a_u - margin)
+    u_hi = dr.select((cell.u0 + cell.size) == 1.0, 1.0 + BORDER_MARGIN, a_u + side + margin)
+    v_lo = dr.select(cell.v0 == 0.0, -BORDER_MARGIN, a_v - margin)
+    v_hi = dr.select((cell.v0 + cell.size) == 1.0, 1.0 + BORDER_MARGIN, a_v + side + margin)
+    u_lo = _fmax(u_lo, a_u - margin)
+    u_hi = _fmin(u_hi, a_u + side + margin)
+    v_lo = _fmax(v_lo, a_v - margin)
+    v_hi = _fmin(v_hi, a_v + side + margin)
+    found = candidate & (dr.fma(Fx, Fx, Fy * Fy) <= tol * tol) & \
+        (ul >= u_lo) & (ul <= u_hi) & (vl >= v_lo) & (vl <= v_hi) & (t > 0.0) & (t < t_best)
+    return found, t, ul, vl, unique
+
+
+@dr.syntax
+def _push_children(T, split, leaf, sub, rect, q, tol, entry_t, t_best, stack, stack_sub, sp):
+    """Push the four sub-rectangles of ``sub`` where ``split`` (rare: a symbolic branch).
+
+    The children are split off here (de Casteljau at the middle) only to cull those whose
+    hull misses the ray (bounding rectangle and :func:`_separated`) and to push the others
+    nearest on top; a visit recomputes them from the leaf. The cull uses twice the visit's
+    tolerance, so it never drops a child that the visit would keep.
+    """
+    if split:
+        sp = _push_split(T, leaf, sub, rect.depth, q, tol, entry_t, t_best, stack,
+                         stack_sub, sp)
+    return sp
+
+
+def _push_split(T, leaf, sub, depth, q, tol, entry_t, t_best, stack, stack_sub, sp):
+    lead = MAX_SUB_DEPTH - 1 - depth
+    su0, sv0 = (sub >> 4) & 0xFF, (sub >> 12) & 0xFF
+    halves = [patch_math.split_net(c) for c in (q.x, q.y, q.z)]   # [coord][s][t] -> 16 points
+    wide = 2.0 * tol
+    keys, codes = [], []
+    for c in range(4):
+        child = Net(*(halves[k][c >> 1][c & 1] for k in range(3)))
+        x_lo, x_hi, y_lo, y_hi, z_lo, z_hi = child.bounds()
+        keep = (x_lo <= wide) & (x_hi >= -wide) & (y_lo <= wide) & (y_hi >= -wide) & \
+            (z_hi > -wide) & (z_lo <= t_best + wide)
+        keep &= ~_separated(child.x, child.y, wide)
+        keys.append(dr.select(keep, _fmax(z_lo - wide, entry_t), dr.inf))
+        codes.append((depth + 1) | ((su0 + (T.UInt32(c >> 1) << lead)) << 4) |
+                     ((sv0 + (T.UInt32(c & 1) << lead)) << 12))
+    _sort4(keys, codes)
+    ref = T.UInt32(leaf | LEAF_BIT | SUB_BIT)
+    for c in (3, 2, 1, 0):
+        stack[sp] = _pack(T, ref, keys[c])
+        stack_sub[sp] = codes[c]
+        sp = sp + dr.select(keys[c] < dr.inf, T.UInt32(1), T.UInt32(0))
+    return sp
+
+
+def _sort4(keys, values):
+    """Sort four keys ascending, and their values with them, in place (5-comparator
+    network)."""
+    for a, b in ((0, 1), (2, 3), (0, 2), (1, 3), (1, 2)):
+        swap = keys[b] < keys[a]
+        keys[a], keys[b] = dr.select(swap, keys[b], keys[a]), dr.select(swap, keys[a], keys[b])
+        values[a], values[b] = (dr.select(swap, values[b], values[a]),
+                                dr.select(swap, values[a], values[b]))
+
+
+def _sub_rect(sub, T):
+    """Decode a sub-rectangle code ``depth | su << 4 | sv << 12`` (``su, sv`` in units of
+    ``2**-MAX_SUB_DEPTH``) into a :class:`SubRect` in leaf-local parameters."""
+    depth = sub & 0xF
+    unit = 1.0 / (1 << MAX_SUB_DEPTH)
+    return SubRect(depth=depth, a_u=T.Float((sub >> 4) & 0xFF) * unit,
+                   a_v=T.Float((sub >> 12) & 0xFF) * unit,
+                   side=T.Float(T.UInt32(1) << (MAX_SUB_DEPTH - depth)) * unit)
+
+
+@dr.syntax
+def _restrict(q, active, rect):
+    """The net of the sub-rectangle ``rect`` of the leaf net ``q``, where ``active``."""
+    qx, qy, qz = list(q.x), list(q.y), list(q.z)
+    if active:
+        qx, qy, qz = (patch_math.restrict_net(c, rect.a_u, rect.a_u + rect.side, rect.a_v,
+                                              rect.a_v + rect.side) for c in (qx, qy, qz))
+    return Net(qx, qy, qz)
+
+
+def _newton_step(qx, qy, u, v):
+    """One damped Newton step on ``F``; returns ``(u, v, |step|)``."""
+    Fx, Fy, Fux, Fuy, Fvx, Fvy = _eval_2d(qx, qy, u, v)
+    det = Fux * Fvy - Fuy * Fvx
+    ok = dr.abs(det) > 0.0
+    inv = dr.select(ok, dr.rcp(det), 0.0)
+    du = (Fx * Fvy - Fy * Fvx) * inv
+    dv = (Fux * Fy - Fuy * Fx) * inv
+    # Damping: a step longer than the leaf is cut back, so a bad start cannot run away.
+    step = _fmax(dr.abs(du), dr.abs(dv))
+    damp = dr.select(step > 0.5, 0.5 / step, 1.0)
+    u = _fmin(_fmax(u - du * damp, -0.5), 1.5)
+    v = _fmin(_fmax(v - dv * damp, -0.5), 1.5)
+    return u, v, step * damp
+
+
+@dr.syntax
+def _newton_finish(T, qx, qy, u, v, step):
+    """The remaining steps up to :data:`NEWTON_STEPS`, per lane until its step is below
+    :data:`NEWTON_CONVERGED` (further steps would move ``(u, v)`` by rounding only)."""
+    i = T.UInt32(NEWTON_FIXED_STEPS)
+    while dr.hint((i < NEWTON_STEPS) & (step > NEWTON_CONVERGED), max_iterations=-1,
+                  label="bezier_newton"):
+        u, v, step = _newton_step(qx, qy, u, v)
+        i += 1
+    return u, v
+
+
+def _unique_root(qx, qy):
+    """Whether ``F`` is one-to-one on the (sub-)leaf, so the ray meets it at most once.
+
+    ``F(p) - F(q) = Δu A + Δv B`` with ``A``, ``B`` averages of ``F_u``, ``F_v``, which lie in the
+    bounding boxes of their Bézier nets; if ``det(A, B)`` keeps one sign over both boxes
+    (interval arithmetic), ``F(p) = F(q)`` forces ``p = q``. Where that fails, the test for
+    collapsed edges (:func:`_unique_root_pole`) runs, only on packets that need it.
+    """
+    def box(pairs):
+        xs = [qx[b] - qx[a] for a, b in pairs]
+        ys = [qy[b] - qy[a] for a, b in pairs]
+        x_lo, x_hi, y_lo, y_hi = xs[0], xs[0], ys[0], ys[0]
+        for x, y in zip(xs[1:], ys[1:]):
+            x_lo, x_hi = _fmin(x_lo, x), _fmax(x_hi, x)
+            y_lo, y_hi = _fmin(y_lo, y), _fmax(y_hi, y)
+        return x_lo, x_hi, y_lo, y_hi
+
+    ux0, ux1, uy0, uy1 = box([(4 * i + j, 4 * i + 4 + j) for i in range(3) for j in range(4)])
+    vx0, vx1, vy0, vy1 = box([(4 * i + j, 4 * i + j + 1) for i in range(4) for j in range(3)])
+    unique = _det_one_sign(ux0, ux1, uy0, uy1, vx0, vx1, vy0, vy1)
+    return _unique_fallback(qx, qy, unique)
+
+
+@dr.syntax
+def _unique_fallback(qx, qy, unique):
+    if ~unique:
+        unique = _unique_root_pole(qx, qy)
+    return unique
+
+
+def _det_one_sign(ux0, ux1, uy0, uy1, vx0, vx1, vy0, vy1):
+    """Whether ``det(A, B)`` keeps one sign for ``A``, ``B`` in the boxes (interval product)."""
+    def mul(a0, a1, b0, b1):
+        p = (a0 * b0, a0 * b1, a1 * b0, a1 * b1)
+        return (_fmin(_fmin(p[0], p[1]), _fmin(p[2], p[3])),
+                _fmax(_fmax(p[0], p[1]), _fmax(p[2], p[3])))
+
+    p0, p1 = mul(ux0, ux1, vy0, vy1)          # F_u.x * F_v.y
+    m0, m1 = mul(uy0, uy1, vx0, vx1)          # F_u.y * F_v.x
+    det_lo, det_hi = p0 - m1, p1 - m0
+    return (det_lo > 0.0) | (det_hi < 0.0)
+
+
+def _unique_root_pole(qx, qy):
+    """:func:`_unique_root` where an edge of the net may be collapsed.
+
+    Poles: where an edge of the net is collapsed to one point (say the row ``u = 0``), ``F_v``
+    vanishes there and its box contains 0, so the plain test cannot succeed. Then
+    ``F_v = u G`` with ``G`` in the hull of the other rows' ``v``-differences weighted
+    ``(3, 3/2, 1)`` (``B_i(u) / u`` in the quadratic Bernstein basis), and
+    ``F(p) - F(q) = Δu A + Δv ū G̅`` with ``ū >= 0`` the mean of ``u`` on the segment and
+    ``G̅`` a weighted mean of ``G``: one sign of ``det(A, G)`` over the boxes forces ``p = q``
+    or both points on the collapsed edge, which is one point of the surface. Likewise for the
+    other three edges (the row ``u = 1``: weights ``(1, 3/2, 3)`` on rows 0..2; columns in ``v``).
+    """
+    def box(xs, ys):
+        x_lo, x_hi, y_lo, y_hi = xs[0], xs[0], ys[0], ys[0]
+        for x, y in zip(xs[1:], ys[1:]):
+            x_lo, x_hi = _fmin(x_lo, x), _fmax(x_hi, x)
+            y_lo, y_hi = _fmin(y_lo, y), _fmax(y_hi, y)
+        return x_lo, x_hi, y_lo, y_hi
+
+    def same(ids):
+        ok = (qx[ids[0]] == qx[ids[1]]) & (qy[ids[0]] == qy[ids[1]])
+        for k in ids[2:]:
+            ok &= (qx[ids[0]] == qx[k]) & (qy[ids[0]] == qy[k])
+        return ok
+
+    # Differences along u (i -> i + 1) by column j, and along v (j -> j + 1) by row i.
+    dux = [[qx[4 * i + 4 + j] - qx[4 * i + j] for i in range(3)] for j in range(4)]
+    duy = [[qy[4 * i + 4 + j] - qy[4 * i + j] for i in range(3)] for j in range(4)]
+    dvx = [[qx[4 * i + j + 1] - qx[4 * i + j] for j in range(3)] for i in range(4)]
+    dvy = [[qy[4 * i + j + 1] - qy[4 * i + j] for j in range(3)] for i in range(4)]
+
+    def weighted(dx, dy, lo_edge, hi_edge):
+        """The differences of the 4 lines (rows for ``F_v``, columns for ``F_u``), the
+        collapsed first (last) line replaced by the others weighted (3, 3/2, 1)
+        ((1, 3/2, 3))."""
+        lines_x, lines_y = list(dx), list(dy)
+        for line in range(4):
+            if line in (1, 2):
+                w_a = dr.select(lo_edge, 3.0 if line == 1 else 1.5,
+                                dr.select(hi_edge, 1.5 if line == 1 else 3.0, 1.0))
+                lines_x[line] = [w_a * x for x in dx[line]]
+                lines_y[line] = [w_a * y for y in dy[line]]
+        # Line 0 collapsed (lo_edge): its zero differences become line 3's (weight 1);
+        # line 3 collapsed (hi_edge): become line 0's (weight 1).
+        lines_x[0] = [dr.select(lo_edge, a, b) for a, b in zip(dx[3], dx[0])]
+        lines_y[0] = [dr.select(lo_edge, a, b) for a, b in zip(dy[3], dy[0])]
+        lines_x[3] = [dr.select(hi_edge, a, b) for a, b in zip(dx[0], dx[3])]
+        lines_y[3] = [dr.select(hi_edge, a, b) for a, b in zip(dy[0], dy[3])]
+        return ([x for line in lines_x for x in line], [y for line in lines_y for y in line])
+
+    u0 = same([0, 1, 2, 3])            # row u = 0 collapsed
+    u1 = same([12, 13, 14, 15])        # row u = 1
+    v0 = same([0, 4, 8, 12])           # column v = 0
+    v1 = same([3, 7, 11, 15])          # column v = 1
+    # F_v carries the factor of a collapsed row (u0 first: where both rows collapse, the
+    # other's zero differences stay in the box and the test fails, which is safe).
+    ux0, ux1, uy0, uy1 = box(*weighted(dux, duy, v0, v1 & ~v0))
+    vx0, vx1, vy0, vy1 = box(*weighted(dvx, dvy, u0, u1 & ~u0))
+    return _det_one_sign(ux0, ux1, uy0, uy1, vx0, vx1, vy0, vy1)
+
+
+def _separated(qx, qy, tol):
+    """Whether a line normal to the net's mean ``u`` or ``v`` direction separates the projected
+    control points from the ray (the origin), by more than ``tol``.
+
+    The bounding rectangle in the ray frame is loose for a leaf seen edge-on along a diagonal
+    of the frame (near silhouettes, where misses would be split); these two axes follow the
+    leaf's own edges."""
+    out = None
+    for (a, b, c, d) in ((12, 0, 15, 3), (3, 0, 15, 12)):
+        ex, ey = (qx[a] - qx[b]) + (qx[c] - qx[d]), (qy[a] - qy[b]) + (qy[c] - qy[d])
+        px, py = -ey, ex
+        lo = hi = dr.fma(px, qx[0], py * qy[0])
+        for m in range(1, 16):
+            w = dr.fma(px, qx[m], py * qy[m])
+            lo, hi = _fmin(lo, w), _fmax(hi, w)
+        margin = tol * (dr.abs(px) + dr.abs(py))
+        sep = (lo > margin) | (hi < -margin)
+        out = sep if out is None else out | sep
+    return out
+
+
+def _triangle_start(ax, ay, bx, by, cx, cy, dx, dy):
+    """Parameters where the ray (the 2D origin) meets the corner triangles, clamped to [0,1]².
+
+    Corners ``a = S(0,0)``, ``b = S(1,0)``, ``c = S(0,1)``, ``d = S(1,1)`` (projected). Triangle
+    ``(a, b, d)`` maps to ``u >= v`` and ``(a, d, c)`` to ``v >= u``.
+    """
+    def bary(px, py, qx_, qy_, rx, ry):
+        # Barycentric weights of the origin in triangle (p, q, r); None-safe for degenerate ones.
+        area = (qx_ - px) * (ry - py) - (qy_ - py) * (rx - px)
+        wq = (px * (ry - py) - py * (rx - px)) * -1.0
+        wr = (qx_ - px) * (-py) - (qy_ - py) * (-px)
+        ok = dr.abs(area) > 0.0
+        inv = dr.select(ok, dr.rcp(area), 0.0)
+        return wq * inv, wr * inv, ok
+
+    # Triangle (a, b, d): (u, v) = (w_b + w_d, w_d).
+    wb, wd, ok1 = bary(ax, ay, bx, by, dx, dy)
+    u1, v1 = wb + wd, wd
+    # Triangle (a, d, c): (u, v) = (w_d, w_d + w_c).
+    wd2, wc, ok2 = bary(ax, ay, dx, dy, cx, cy)
+    u2, v2 = wd2, wd2 + wc
+    use_first = ok1 & ((u1 >= v1) | ~ok2)
+    u = dr.select(use_first, u1, dr.select(ok2, u2, 0.5))
+    v = dr.select(use_first, v1, dr.select(ok2, v2, 0.5))
+    u = dr.select(dr.isfinite(u), u, 0.5)
+    v = dr.select(dr.isfinite(v), v, 0.5)
+    return _fmin(_fmax(u, 0.0), 1.0), _fmin(_fmax(v, 0.0), 1.0)
+
+
+def _eval_2d(qx, qy, u, v):
+    """``F`` and its partial derivatives for the projected control points (2 coordinates)."""
+    Bu, Bv = patch_math.bernstein(u), patch_math.bernstein(v)
+    dBu, dBv = patch_math.bernstein_derivative(u), patch_math.bernstein_derivative(v)
+    Fx = Fy = Fux = Fuy = Fvx = Fvy = None
+    for i in range(4):
+        r = 4 * i
+        Rx = qx[r] * Bv[0] + qx[r + 1] * Bv[1] + qx[r + 2] * Bv[2] + qx[r + 3] * Bv[3]
+        Ry = qy[r] * Bv[0] + qy[r + 1] * Bv[1] + qy[r + 2] * Bv[2] + qy[r + 3] * Bv[3]
+        Sx = qx[r] * dBv[0] + qx[r + 1] * dBv[1] + qx[r + 2] * dBv[2] + qx[r + 3] * dBv[3]
+        Sy = qy[r] * dBv[0] + qy[r + 1] * dBv[1] + qy[r + 2] * dBv[2] + qy[r + 3] * dBv[3]
+        if i == 0:
+            Fx, Fy, Fux, Fuy = Rx * Bu[0], Ry * Bu[0], Rx * dBu[0], Ry * dBu[0]
+            Fvx, Fvy = Sx * Bu[0], Sy * Bu[0]
+        else:
+            Fx, Fy = dr.fma(Rx, Bu[i], Fx), dr.fma(Ry, Bu[i], Fy)
+            Fux, Fuy = dr.fma(Rx, dBu[i], Fux), dr.fma(Ry, dBu[i], Fuy)
+            Fvx, Fvy = dr.fma(Sx, Bu[i], Fvx), dr.fma(Sy, Bu[i], Fvy)
+    return Fx, Fy, Fux, Fuy, Fvx, Fvy
+
+
+def _eval_final(qx, qy, qz, u, v):
+    """``F`` and the distance ``t`` along the unit direction at ``(u, v)``."""
+    Bu, Bv = patch_math.bernstein(u), patch_math.bernstein(v)
+    out = []
+    for q in (qx, qy, qz):
+        acc = None
+        for i in range(4):
+            r = 4 * i
+            row = q[r] * Bv[0] + q[r + 1] * Bv[1] + q[r + 2] * Bv[2] + q[r + 3] * Bv[3]
+            acc = row * Bu[0] if acc is None else dr.fma(row, Bu[i], acc)
+        out.append(acc)
+    return out
+
+
+def _orthonormal_basis(n, T):
+    """Two unit vectors orthogonal to the unit ``n`` (Duff et al. 2017, branchless)."""
+    sign = dr.copysign(1.0, n.z)
+    a = -1.0 / (sign + n.z)
+    b = n.x * n.y * a
+    s = T.Array3f(dr.fma(n.x * n.x * a, sign, 1.0), sign * b, -sign * n.x)
+    t = T.Array3f(b, dr.fma(n.y * n.y, a, sign), -n.y)
+    return s, t
+

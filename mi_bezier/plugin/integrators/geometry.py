@@ -1,0 +1,120 @@
+"""What the exact integrators share: a scene's geometry with Bézier shapes intersected exactly.
+
+Mitsuba 3.9.1 sends ``scene.ray_intersect`` to Embree with the triangles of every shape, the
+``bezier`` shapes' tessellations included. The exact integrators instead intersect all the
+scene's ``bezier`` patches with one exact query (one tree over the patches of every Bézier
+shape), and everything else with a second scene that holds only the other shapes, and keep the
+nearer hit; so a Bézier shape is never hit twice and its triangles are never seen. Per ray and
+bounce that is two traversals, whatever the number of Bézier shapes, shadow rays included.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from ...exact import ExactIntersector
+from .. import records
+from ..shape import build_apart, is_bezier
+
+#: Shadow rays towards points sampled on a Bézier emitter stop this many times its
+#: ``max_error`` short of the point: the sample lies on the triangles, within ``max_error`` of
+#: the exact surface, which must not occlude its own emission.
+EMITTER_OFFSET_FACTOR = 4.0
+
+
+class ExactGeometry:
+    """The surfaces of a scene, with every ``bezier`` shape intersected exactly.
+
+    Args:
+        scene: the ``mi.Scene`` to render.
+    """
+
+    #: The geometries of the most recently rendered scenes (``mi.Scene`` takes no weak
+    #: references, so the cache is bounded instead: it keeps these scenes alive).
+    _recent = []
+    CACHE_SIZE = 2
+
+    @classmethod
+    def of(cls, scene) -> "ExactGeometry":
+        """The exact geometry of ``scene``, cached for the last :data:`CACHE_SIZE` scenes."""
+        for entry in cls._recent:
+            if entry.scene is scene and entry.generations == entry._generations():
+                return entry
+        entry = cls(scene)
+        cls._recent = [entry] + cls._recent[:cls.CACHE_SIZE - 1]
+        return entry
+
+    def __init__(self, scene):
+        self.scene = scene
+        self.beziers = [s for s in scene.shapes() if is_bezier(s)]
+        others = [s for s in scene.shapes() if not is_bezier(s)]
+        # Keyed by their own ids: load_dict gives each shape object its key as id.
+        keys = [s.id() or f"shape_{k}" for k, s in enumerate(others)]
+        if len(set(keys)) != len(keys):
+            keys = [f"shape_{k}" for k in range(len(others))]
+        self.others = mi.load_dict({"type": "scene", **dict(zip(keys, others))})
+        self.has_others = len(others) > 0
+        #: (emitter, offset) of the area emitters that sit on Bézier shapes.
+        self.bezier_emitters = [(s.emitter(), EMITTER_OFFSET_FACTOR * s.tessellation.max_error)
+                                for s in self.beziers if s.emitter() is not None]
+        #: The control-point versions the exact structure was built from.
+        self.generations = self._generations()
+        counts = [s.control_points_world.shape[0] for s in self.beziers]
+        #: Patches of Bézier shape ``k`` are ``patch_offsets[k]:patch_offsets[k + 1]`` of
+        #: :attr:`exact`.
+        self.patch_offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        #: One exact intersector over the patches of every Bézier shape (``None`` if none).
+        self.exact = None
+        if len(self.beziers) == 1:
+            self.exact = self.beziers[0].exact_intersector()
+        elif self.beziers:
+            world = np.concatenate([s.control_points_world for s in self.beziers])
+            self.exact = build_apart(lambda: ExactIntersector(world))
+        if self.exact is not None:
+            self.exact.prepare(dr.backend_v(mi.Float))  # upload before any tracing
+
+    def _generations(self):
+        return tuple(s.generation for s in self.beziers)
+
+    def ray_intersect(self, ray, active=True):
+        """Nearest surface interaction along ``ray`` (``mi.SurfaceInteraction3f``)."""
+        active = mi.Bool(active)
+        si = self.others.ray_intersect(ray, mi.RayFlags.All, False, active)
+        if self.exact is None:
+            return si
+        ray_b = mi.Ray3f(ray)
+        ray_b.maxt = dr.minimum(ray.maxt, si.t)
+        valid, t, uv, patch = self.exact.intersect(ray_b, active)
+        valid, patch = mi.Bool(valid), mi.UInt32(patch)
+        for k, shape in enumerate(self.beziers):
+            lo, hi = int(self.patch_offsets[k]), int(self.patch_offsets[k + 1])
+            mine = valid & (patch >= lo) & (patch < hi) if len(self.beziers) > 1 else valid
+            pi = records.preliminary_intersection((mine, t, uv, patch - lo), shape)
+            si = dr.select(mine, shape.compute_surface_interaction(ray, pi, mi.RayFlags.All,
+                                                                   mine), si)
+        return si
+
+    def ray_test(self, ray, active=True):
+        """Whether anything blocks ``ray`` before ``ray.maxt``."""
+        active = mi.Bool(active)
+        hit = self.others.ray_test(ray, active)
+        if self.exact is not None:
+            hit |= mi.Bool(self.exact.test(ray, active & ~hit))
+        return hit
+
+    def shadow_ray(self, si, ds):
+        """The visibility ray from ``si`` to the emitter sample ``ds``."""
+        ray = si.spawn_ray_to(ds.p)
+        offset = mi.Float(0.0)
+        for emitter, length in self.bezier_emitters:
+            offset = dr.select(ds.emitter == mi.EmitterPtr(emitter), length, offset)
+        ray.maxt = dr.maximum(ray.maxt - offset, 0.0)
+        return ray
+
+
+def mis_weight(pdf_a, pdf_b):
+    """Balance heuristic of ``pdf_a`` against ``pdf_b`` (0 where both vanish)."""
+    a2 = dr.square(pdf_a)
+    return dr.detach(dr.select(pdf_a > 0, a2 / (a2 + dr.square(pdf_b)), 0))

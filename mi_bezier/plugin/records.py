@@ -1,0 +1,127 @@
+"""Mitsuba records from exact hits: ``PreliminaryIntersection3f`` and ``SurfaceInteraction3f``.
+
+The exact backend answers in plain Dr.Jit arrays (:mod:`mi_bezier.exact`); this module packs
+them as Mitsuba's own shapes do, so a ``bezier`` shape's ``ray_intersect_preliminary`` /
+``compute_surface_interaction`` / ``ray_intersect`` behave like a sphere's: ``pi.is_valid()``
+exactly on hits, the fields ``ray_flags`` asks for, and the rest of the record finalized as
+``PreliminaryIntersection3f.compute_surface_interaction`` does.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+
+from ..core import patch as patch_math
+from ..core import patches
+
+
+def preliminary_intersection(hit, shape) -> "mi.PreliminaryIntersection3f":
+    """Pack an exact hit ``(valid, t, uv, patch_index)`` for ``shape``.
+
+    Returns:
+        ``pi`` with ``valid``, ``t`` (``inf`` on a miss), ``prim_uv`` (the patch's ``(u, v)``),
+        ``prim_index`` (the patch), ``shape_index = 0`` and ``shape`` (null on a miss).
+    """
+    valid, t, uv, index = hit
+    valid = mi.Bool(valid)
+    pi = dr.zeros(mi.PreliminaryIntersection3f, dr.width(t))
+    pi.valid = valid
+    pi.t = mi.Float(t)
+    pi.prim_uv = mi.Point2f(uv)
+    pi.prim_index = mi.UInt32(index)
+    pi.shape_index = mi.UInt32(0)
+    pi.shape = dr.select(valid, mi.ShapePtr(shape), dr.zeros(mi.ShapePtr))
+    return pi
+
+
+def surface_interaction(shape, ray, pi, ray_flags=mi.RayFlags.All, active=True):
+    """The complete ``mi.SurfaceInteraction3f`` of an exact ``pi`` on a ``bezier`` shape.
+
+    Geometry comes from the patch itself at ``pi.prim_uv`` (gathered from the shape's
+    differentiable ``control_points`` and its ``to_world``): ``p = S(u, v)``; ``n`` the unit
+    ``∂S/∂u × ∂S/∂v`` (limit normal at poles, negated by ``flip_normals``). As for Mitsuba's
+    shapes, ``ray_flags`` selects the rest: ``UV`` the patch's ``(u, v)``, ``dPdUV``
+    ``∂S/∂u, ∂S/∂v``, ``dNGdUV``/``dNSdUV`` the exact normal derivatives (Weingarten),
+    ``ShadingFrame`` the frame ``s, t`` of ``sh_frame.n = n`` (``s`` along ``dp_du``, by
+    ``initialize_sh_frame``; without the flag ``s = t = 0``), ``DetachShape`` no gradients to
+    the shape; fields not asked for stay zero, as on Mitsuba's sphere. Then
+    ``t, time, wavelengths, wi, shape, prim_index`` are set as
+    ``PreliminaryIntersection3f.compute_surface_interaction`` sets them; invalid lanes have
+    ``t = inf``, a null shape, ``wi = -ray.d`` and zero geometry, as Mitsuba's records.
+
+    Args:
+        shape: the ``bezier`` shape.
+        ray: the ``mi.Ray3f`` that gave ``pi``.
+        pi: its ``mi.PreliminaryIntersection3f`` (from the shape's exact routine).
+        ray_flags: ``mi.RayFlags`` (an ``int`` works too).
+        active: lane mask.
+    """
+    flags = int(ray_flags)
+
+    def has(flag):
+        return (flags & int(flag)) != 0
+
+    need_dn = has(mi.RayFlags.dNGdUV) or has(mi.RayFlags.dNSdUV)
+    need_dp = has(mi.RayFlags.dPdUV) or need_dn
+    need_uv = has(mi.RayFlags.UV) or need_dp
+    active = mi.Bool(active) & pi.is_valid()
+    width = dr.width((pi.t, active))
+
+    with dr.suspend_grad(when=has(mi.RayFlags.DetachShape)):
+        index = dr.select(active, pi.prim_index, 0)
+        P = shape.world_control_points(index, active)
+        scale = dr.gather(mi.Float, shape.normal_scale_buffer(), index, active)
+        u, v = dr.clip(pi.prim_uv.x, 0.0, 1.0), dr.clip(pi.prim_uv.y, 0.0, 1.0)
+        S, S_u, S_v, n = patches.surface(P, u, v, scale)
+        if shape.has_flipped_normals():
+            n = -n
+
+        # Lanes without a hit get the zero record Mitsuba's vcall through a null ``pi.shape``
+        # gives. The shading frame is ``n`` alone here (``s = t = 0``), as in Mitsuba's shapes;
+        # ``ShadingFrame`` completes it below.
+        si = dr.zeros(mi.SurfaceInteraction3f, width)
+        si.t = dr.select(active, pi.t, dr.inf)
+        si.p = dr.select(active, mi.Point3f(S), 0.0)
+        si.n = dr.select(active, mi.Normal3f(n), 0.0)
+        si.sh_frame = mi.Frame3f(dr.zeros(mi.Vector3f, width), dr.zeros(mi.Vector3f, width),
+                                 si.n)
+        if need_uv:
+            si.uv = dr.select(active, mi.Point2f(u, v), 0.0)
+        if need_dp:
+            si.dp_du = dr.select(active, mi.Vector3f(S_u), 0.0)
+            si.dp_dv = dr.select(active, mi.Vector3f(S_v), 0.0)
+        if need_dn:
+            dn_du, dn_dv = _normal_derivatives(P, u, v, S_u, S_v, n)
+            si.dn_du = dr.select(active, dn_du, 0.0)
+            si.dn_dv = dr.select(active, dn_dv, 0.0)
+
+    si.prim_index = dr.select(active, pi.prim_index, 0)
+    si.shape = dr.select(active, mi.ShapePtr(shape), dr.zeros(mi.ShapePtr))
+    si.instance = dr.zeros(mi.ShapePtr)
+    # SurfaceInteraction::finalize_surface_interaction (interaction.h, Mitsuba 3.9.1).
+    si.time = ray.time
+    si.wavelengths = ray.wavelengths
+    if has(mi.RayFlags.ShadingFrame):
+        # s: Gram-Schmidt of dp_du against n (coordinate_system(n) where dp_du = 0), t = n × s
+        si.initialize_sh_frame()
+    si.wi = dr.select(active, si.to_local(-ray.d), -ray.d)
+    return si
+
+
+def _normal_derivatives(P, u, v, S_u, S_v, n):
+    """``∂n/∂u``, ``∂n/∂v`` of the unit normal ``n = ±N / |N|``, ``N = S_u × S_v``: the part of
+    ``∂N`` orthogonal to ``n``, over ``|N|`` (zero where ``N`` vanishes, at poles)."""
+    S_uu, S_uv, S_vv = patch_math.evaluate_second(P, u, v)
+    N = dr.cross(S_u, S_v)
+    length = dr.norm(N)
+    inv = dr.select(length > 0.0, dr.rcp(length), 0.0)
+    sign = dr.sign(dr.dot(N, n))
+    out = []
+    for dN in (dr.cross(S_uu, S_v) + dr.cross(S_u, S_uv),
+               dr.cross(S_uv, S_v) + dr.cross(S_u, S_vv)):
+        out.append(mi.Vector3f((dN - n * dr.dot(n, dN)) * (inv * sign)))
+    return out
+
+
+__all__ = ["preliminary_intersection", "surface_interaction"]
