@@ -38,9 +38,8 @@ tree) uploaded to one backend (:class:`Buffers`), and works on detached ``drjit.
 
 Performance notes (LLVM backend): min/max are compare-and-select (:func:`_fmin`), one
 instruction where ``dr.minimum`` is several. The 4-wide gathers (``dr.gather(Array4f, ...)``)
-compile to four hardware gathers each: Dr.Jit emits packet loads only from a 64-byte aligned
-source, and ``Type(numpy_array)`` maps numpy's memory as it is; 64-byte aligned buffers
-(packet loads plus transposes) measured 3-5 % slower.
+compile to packet loads because every buffer is 64-byte aligned (:class:`Buffers`); from
+unaligned memory they are four hardware gathers each, 25-35 % slower overall.
 
 :func:`trace` is pure (gathers only, no scatter), so it can become a native shape
 intersection.
@@ -52,6 +51,7 @@ import importlib
 from dataclasses import dataclass
 
 import drjit as dr
+import numpy as np
 
 from ..core import patch as patch_math
 from .build import EMPTY, LEAF_BIT, LEAF_MASK, MAX_SUB_DEPTH, SUB_BIT, DEVICE_ARRAYS, Tree
@@ -98,9 +98,12 @@ class Types:
 class Buffers:
     """A :class:`~mi_bezier.exact.build.Tree` uploaded to one backend.
 
-    (The numpy arrays are mapped as they are: copying them into memory Dr.Jit allocated
-    itself, which makes its gathers packet loads, measured no faster and needs a scatter,
-    which is not allowed when the buffers are first uploaded inside a symbolic loop.)
+    The numpy arrays are copied to 64-byte aligned memory and mapped there. Dr.Jit compiles
+    4-wide gathers from a 64-byte aligned source into packet loads, and others into four
+    hardware gathers: with numpy's own (varying) alignment the traversal was 25-35 % slower
+    and each process compiled a kernel of its own, missing Dr.Jit's kernel cache. (Memory
+    Dr.Jit allocates itself would need a scatter, which is not allowed when the buffers are
+    first uploaded inside a symbolic loop.)
 
     Args:
         tree: the :class:`~mi_bezier.exact.build.Tree`.
@@ -111,9 +114,20 @@ class Buffers:
         T = self.types = Types(backend)
         for name in DEVICE_ARRAYS:
             array = getattr(tree, name)
-            setattr(self, name, (T.UInt32 if array.dtype.kind == "u" else T.Float)(array))
+            setattr(self, name, (T.UInt32 if array.dtype.kind == "u" else T.Float)(
+                _aligned(array)))
         self.root = tree.root
         self.stack_size = tree.stack_size
+
+
+def _aligned(array):
+    """A copy of the 1D ``array`` at a 64-byte boundary (kept alive by the view's base)."""
+    size = array.nbytes
+    raw = np.empty(size + 64, dtype=np.uint8)
+    start = -raw.ctypes.data % 64
+    view = raw[start:start + size].view(array.dtype)
+    view[...] = array
+    return view
 
 
 @dataclass
