@@ -51,7 +51,7 @@ LEAF_MASK = 0x3FFFFFFF
 EMPTY = 0xFFFFFFFF
 
 #: The arrays of a :class:`Tree` that the kernel reads (uploaded per backend).
-DEVICE_ARRAYS = ("node_q", "leaf_cp", "leaf_header", "leaf_obb", "leaf_patch", "patch_cp",
+DEVICE_ARRAYS = ("node_q", "leaf_header", "leaf_obb", "leaf_patch", "patch_cp",
                  "patch_scale")
 
 
@@ -67,7 +67,6 @@ class Tree:
 
     hierarchy: Hierarchy = field(repr=False)
     node_q: np.ndarray = field(repr=False)
-    leaf_cp: np.ndarray = field(repr=False)
     leaf_header: np.ndarray = field(repr=False)
     leaf_obb: np.ndarray = field(repr=False)
     leaf_patch: np.ndarray = field(repr=False)
@@ -186,7 +185,6 @@ def _flatten(cp, h):
     stack_size = 3 * levels + 4 * MAX_SUB_DEPTH + 4
 
     # ---- Leaves: control points in float32 (x[16], y[16], z[16]) and parameter rectangle ----
-    leaf_cp = h.control_points[leaves].reshape(-1, 16, 3).transpose(0, 2, 1)
     size = (UV_SCALE >> h.depth[leaves].astype(np.int64)) / UV_SCALE
     diag = np.linalg.norm(h.bbox_max[leaves] - h.bbox_min[leaves], axis=1)
     header = np.stack([h.uv_min[leaves, 0] / UV_SCALE, h.uv_min[leaves, 1] / UV_SCALE, size,
@@ -194,7 +192,6 @@ def _flatten(cp, h):
     leaf_obb = _leaf_obbs(h.control_points[leaves].reshape(-1, 16, 3), diag)
     return dict(
         node_q=_quantize_nodes(node_box, node_ref),
-        leaf_cp=np.ascontiguousarray(leaf_cp.astype(np.float32).reshape(-1)),
         leaf_header=np.ascontiguousarray(header.astype(np.float32).reshape(-1)),
         leaf_obb=leaf_obb,
         leaf_patch=h.patch_index[leaves].astype(np.uint32),

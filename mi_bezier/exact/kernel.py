@@ -438,20 +438,27 @@ def _visit_leaf(B, leaf, sub, entry_t, ray, hit, stack, stack_sub, sp):
     the search in the children.
     """
     T = B.types
-    X = [dr.gather(T.Array4f, B.leaf_cp, leaf * 12 + k) for k in range(12)]
+    header = dr.gather(T.Array4f, B.leaf_header, leaf)
+    cell = LeafCell(u0=header.x, v0=header.y, size=header.z)
+    patch = dr.gather(T.UInt32, B.leaf_patch, leaf)
+    # The patch's net in the ray frame, then restricted to the (sub-)leaf: leaves keep no
+    # control points of their own (restriction commutes with the projection, both affine).
+    X = [dr.gather(T.Array4f, B.patch_cp, patch * 12 + k) for k in range(12)]
     q = Net([], [], [])
     for m in range(16):
-        r = T.Array3f(X[m // 4][m % 4], X[4 + m // 4][m % 4], X[8 + m // 4][m % 4]) - ray.o
+        r = T.Array3f(*(X[(3 * m + c) // 4][(3 * m + c) % 4] for c in range(3))) - ray.o
         q.x.append(dr.fma(r.x, ray.n1.x, dr.fma(r.y, ray.n1.y, r.z * ray.n1.z)))
         q.y.append(dr.fma(r.x, ray.n2.x, dr.fma(r.y, ray.n2.y, r.z * ray.n2.z)))
         q.z.append(dr.fma(r.x, ray.d.x, dr.fma(r.y, ray.d.y, r.z * ray.d.z)))
     rect = _sub_rect(sub, T)
-    q = _restrict(q, sub != 0, rect)
+    a_u = dr.fma(rect.a_u, cell.size, cell.u0)
+    a_v = dr.fma(rect.a_v, cell.size, cell.v0)
+    side = rect.side * cell.size
+    q = Net(*(patch_math.restrict_net(c, a_u, a_u + side, a_v, a_v + side)
+              for c in (q.x, q.y, q.z)))
 
     # ---- Cull: the convex hull of the projected control points must contain the ray ----
     x_lo, x_hi, y_lo, y_hi, z_lo, z_hi = q.bounds()
-    header = dr.gather(T.Array4f, B.leaf_header, leaf)
-    cell = LeafCell(u0=header.x, v0=header.y, size=header.z)
     tol = RESIDUAL_RELATIVE * header.w + RESIDUAL_ROUNDING * (ray.o_scale + _fmax(
         dr.abs(z_lo), dr.abs(z_hi)))
     candidate = (x_lo <= tol) & (x_hi >= -tol) & (y_lo <= tol) & (y_hi >= -tol) & \
@@ -461,7 +468,7 @@ def _visit_leaf(B, leaf, sub, entry_t, ray, hit, stack, stack_sub, sp):
     hit = Hit(t=dr.select(found, t, hit.t),
               u=dr.select(found, dr.clip(dr.fma(ul, cell.size, cell.u0), 0.0, 1.0), hit.u),
               v=dr.select(found, dr.clip(dr.fma(vl, cell.size, cell.v0), 0.0, 1.0), hit.v),
-              patch=dr.select(found, dr.gather(T.UInt32, B.leaf_patch, leaf), hit.patch))
+              patch=dr.select(found, patch, hit.patch))
 
     # ---- Undecided: split into four sub-rectangles ----
     split = candidate & ~unique & (rect.depth < MAX_SUB_DEPTH) & (z_lo <= hit.t)
