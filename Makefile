@@ -25,9 +25,11 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) benchmarks/bench_build.py
 	$(PY) benchmarks/bench_intersect.py
+	$(PY) benchmarks/bench_exact.py
 
 gallery: $(STAMP)
 	$(PY) tools/gallery.py
+	$(PY) tools/heatmaps.py
 
 references: $(STAMP)
 	$(PY) tests/make_references.py

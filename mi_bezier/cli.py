@@ -55,7 +55,7 @@ DEFAULT_PASS_SPP = 16
 #: Pairs of scene defaults recognised as the film resolution, in order of preference.
 RESOLUTION_DEFAULTS = (("res_x", "res_y"), ("resx", "resy"), ("width", "height"))
 #: Scripts ``bench`` runs from the repository's ``benchmarks/`` folder, when present.
-BENCHMARKS = ("bench_build.py", "bench_intersect.py")
+BENCHMARKS = ("bench_build.py", "bench_intersect.py", "bench_exact.py")
 
 
 class CliError(Exception):

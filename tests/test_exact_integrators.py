@@ -195,3 +195,48 @@ def test08_first_trace_inside_a_symbolic_loop(variant_llvm_ad_rgb):
 
     expected = 2.0 - (0.3 * 0.2 - 0.2 * 0.1 + 0.1)   # plane z = 0.3 x - 0.2 y + 0.1
     assert trace(shape, ray)[0] == pytest.approx(2 * expected, abs=1e-5)
+
+
+def flat_patch(z, x0=-1.0, x1=1.0):
+    """A bilinear patch ``[x0, x1] × [-1, 1]`` at height ``z`` (normal +z)."""
+    i, j = np.meshgrid(np.arange(4) / 3, np.arange(4) / 3, indexing="ij")
+    P = np.stack([x0 + (x1 - x0) * i, -1 + 2 * j, np.full_like(i, z)], axis=-1)[None]
+    return mi.TensorXf(P.astype(np.float32).ravel(), shape=P.shape)
+
+
+def test09_one_exact_query_for_several_shapes(variant_llvm_ad_rgb):
+    """Three Bézier shapes share one exact structure (one query per ray); each hit is
+    attributed to the right shape and patch, the nearest wins, and the statistics AOVs count
+    the query. After a control-point update the scene's structure is rebuilt."""
+    from mi_bezier.plugin.integrators.geometry import ExactGeometry
+    camera = {"type": "orthographic", "to_world": mi.ScalarTransform4f().look_at(
+        origin=[0, 0, 5], target=[0, 0, 0], up=[0, 1, 0]),
+        "film": {"type": "hdrfilm", "width": 32, "height": 32, "rfilter": {"type": "box"}}}
+    scene = mi.load_dict({
+        "type": "scene", "sensor": camera,
+        "low": {"type": "bezier", "control_points": flat_patch(0.0)},
+        "mid": {"type": "bezier", "control_points": flat_patch(1.0, -1.0, 0.0)},
+        "high": {"type": "bezier", "control_points": flat_patch(2.0, -0.5, 0.0)}})
+    geometry = ExactGeometry.of(scene)
+    assert geometry.exact.tree.hierarchy.patch_index.max() == 2   # the three patches, one tree
+    integrator = mi.load_dict({"type": "exact_aov",
+                               "aovs": "p:position,s:shape_index,n:exact_nodes,l:exact_leaves"})
+    assert integrator.aov_names() == ["p.X", "p.Y", "p.Z", "s.I", "n.I", "l.I"]
+    image = np.array(mi.render(scene, integrator=integrator, spp=1))
+    x, z = image[..., 0], image[..., 2]
+    clear = (np.abs(x + 0.5) > 0.05) & (np.abs(x) > 0.05)     # not on a step's edge
+    layer = np.where(x < -0.5, 1, np.where(x < 0.0, 2, 0))    # mid, high, low
+    assert np.allclose(z[clear], layer[clear], atol=1e-5)
+    ids = {int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(s))[0]): s.id()
+           for s in scene.shapes()}
+    names = np.vectorize(lambda v: ids.get(int(v), "?"))(image[..., 3])
+    assert np.all(names[clear] == np.array(["low", "mid", "high"])[layer[clear]])
+    assert (image[..., 4] > 0).all() and (image[..., 5] >= 1).all()
+
+    # Move the lowest patch up to z = 0.5: the cached structure of the scene is stale.
+    params = mi.traverse(scene)
+    params["low.control_points"] = flat_patch(0.5)
+    params.update()
+    assert ExactGeometry.of(scene) is not geometry
+    image = np.array(mi.render(scene, integrator=integrator, spp=1))
+    assert np.allclose(image[..., 2][image[..., 0] > 0.05], 0.5, atol=1e-5)

@@ -74,6 +74,7 @@ class Tree:
     patch_scale: np.ndarray = field(repr=False)
     root: int = 0
     stack_size: int = 0
+    leaf_flatness: float = DEFAULT_LEAF_FLATNESS
 
     @property
     def leaf_count(self) -> int:
@@ -123,7 +124,7 @@ def build_tree(control_points, leaf_flatness: float = DEFAULT_LEAF_FLATNESS,
     """
     cp = patches.validate(control_points)
     h = subdivide(cp, leaf_test(leaf_flatness), max_depth, keep_control_points=True)
-    return Tree(hierarchy=h, **_flatten(cp, h))
+    return Tree(hierarchy=h, leaf_flatness=float(leaf_flatness), **_flatten(cp, h))
 
 
 def _flatten(cp, h):

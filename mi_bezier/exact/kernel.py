@@ -54,7 +54,8 @@ import drjit as dr
 import numpy as np
 
 from ..core import patch as patch_math
-from .build import EMPTY, LEAF_BIT, LEAF_MASK, MAX_SUB_DEPTH, SUB_BIT, DEVICE_ARRAYS, Tree
+from .build import (DEFAULT_LEAF_FLATNESS, DEVICE_ARRAYS, EMPTY, LEAF_BIT, LEAF_MASK,
+                    MAX_SUB_DEPTH, SUB_BIT, Tree)
 
 #: Newton steps per leaf (quadratic convergence from a start inside a flat leaf).
 NEWTON_STEPS = 6
@@ -118,6 +119,8 @@ class Buffers:
                 _aligned(array)))
         self.root = tree.root
         self.stack_size = tree.stack_size
+        #: Whether leaves may be too curved for Newton (a coarse tree), refined per ray.
+        self.refine = tree.leaf_flatness > DEFAULT_LEAF_FLATNESS
 
 
 def _aligned(array):
@@ -459,19 +462,26 @@ def _visit_leaf(B, leaf, sub, entry_t, ray, hit, stack, stack_sub, sp):
 
     # ---- Cull: the convex hull of the projected control points must contain the ray ----
     x_lo, x_hi, y_lo, y_hi, z_lo, z_hi = q.bounds()
-    tol = RESIDUAL_RELATIVE * header.w + RESIDUAL_ROUNDING * (ray.o_scale + _fmax(
+    tol = RESIDUAL_RELATIVE * header.w * rect.side + RESIDUAL_ROUNDING * (ray.o_scale + _fmax(
         dr.abs(z_lo), dr.abs(z_hi)))
     candidate = (x_lo <= tol) & (x_hi >= -tol) & (y_lo <= tol) & (y_hi >= -tol) & \
         (z_hi > 0.0) & (z_lo <= hit.t)
     candidate &= ~_separated(q.x, q.y, tol)
-    found, t, ul, vl, unique = _solve_candidates(T, candidate, q, tol, hit.t, cell, rect)
+    # A tree built coarser than Newton needs is refined here, per ray: a (sub-)leaf that is
+    # still curved is split instead of solved (down to MAX_SUB_DEPTH).
+    curved = dr.zeros(T.Bool, dr.width(candidate))
+    if B.refine:
+        curved = ~_flat(q, x_hi - x_lo, y_hi - y_lo, z_hi - z_lo) & \
+            (rect.depth < MAX_SUB_DEPTH)
+    found, t, ul, vl, unique = _solve_candidates(T, candidate & ~curved, q, tol, hit.t, cell,
+                                                 rect)
     hit = Hit(t=dr.select(found, t, hit.t),
               u=dr.select(found, dr.clip(dr.fma(ul, cell.size, cell.u0), 0.0, 1.0), hit.u),
               v=dr.select(found, dr.clip(dr.fma(vl, cell.size, cell.v0), 0.0, 1.0), hit.v),
               patch=dr.select(found, patch, hit.patch))
 
     # ---- Undecided: split into four sub-rectangles ----
-    split = candidate & ~unique & (rect.depth < MAX_SUB_DEPTH) & (z_lo <= hit.t)
+    split = candidate & (~unique | curved) & (rect.depth < MAX_SUB_DEPTH) & (z_lo <= hit.t)
     sp = _push_children(T, split, leaf, sub, rect, q, tol, entry_t, hit.t, stack, stack_sub,
                         sp)
     return hit, sp, candidate, split
@@ -561,6 +571,31 @@ def _push_split(T, leaf, sub, depth, q, tol, entry_t, t_best, stack, stack_sub, 
         stack_sub[sp] = codes[c]
         sp = sp + dr.select(keys[c] < dr.inf, T.UInt32(1), T.UInt32(0))
     return sp
+
+
+def _flat(q, dx, dy, dz):
+    """Whether the net ``q`` is flat enough for Newton: the leaf bound of
+    :func:`~mi_bezier.core.subdivision.leaf_error` (in the ray frame, where it is the same)
+    below :data:`~mi_bezier.exact.build.DEFAULT_LEAF_FLATNESS` times the net's diagonal."""
+    P = [(q.x[m], q.y[m], q.z[m]) for m in range(16)]
+    worst = None
+    for i in range(4):
+        a = i / 3.0
+        for j in range(4):
+            b = j / 3.0
+            e2 = None
+            for c in range(3):
+                L = (P[0][c] * (1 - a) + P[12][c] * a) * (1 - b) + \
+                    (P[3][c] * (1 - a) + P[15][c] * a) * b
+                e = P[4 * i + j][c] - L
+                e2 = e * e if e2 is None else dr.fma(e, e, e2)
+            worst = e2 if worst is None else _fmax(worst, e2)
+    twist2 = None
+    for c in range(3):
+        w = P[0][c] - P[12][c] - P[3][c] + P[15][c]
+        twist2 = w * w if twist2 is None else dr.fma(w, w, twist2)
+    error = dr.sqrt(worst) + 0.25 * dr.sqrt(twist2)
+    return error <= DEFAULT_LEAF_FLATNESS * dr.sqrt(dr.fma(dx, dx, dr.fma(dy, dy, dz * dz)))
 
 
 def _sort4(keys, values):

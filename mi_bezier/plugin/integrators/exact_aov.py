@@ -5,14 +5,20 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
+from ...exact.kernel import STATISTICS
 from ..variants import variant_class
-from .geometry import ExactGeometry
+from .geometry import ExactGeometry, base_render
 
 #: Channels per AOV type, in the order ``aov.cpp`` writes them (its names come from Mitsuba).
 AOV_WIDTHS = {
     "albedo": 3, "depth": 1, "position": 3, "uv": 2, "geo_normal": 3, "sh_normal": 3,
     "dp_du": 3, "dp_dv": 3, "duv_dx": 2, "duv_dy": 2, "prim_index": 1, "shape_index": 1,
 }
+
+#: Extra AOV types (not in ``aov``): per-pixel counts of the exact traversal of the camera
+#: ray, named ``exact_<statistic>`` after :data:`~mi_bezier.exact.kernel.STATISTICS`; one
+#: channel ``name.I`` each.
+STATISTIC_TYPES = {f"exact_{name}": name for name in STATISTICS}
 
 #: The channels an inner integrator's colour takes (``name.R, .G, .B, .A``).
 RGBA = 4
@@ -57,7 +63,13 @@ class ExactAOVIntegratorBase:
     the patch's own ``(u, v)`` and ``prim_index`` the patch index (``aov`` reports the
     triangle's). ``sh_normal`` is the interaction's shading normal: Mitsuba 3.9.1 does not
     expose ``BSDF::sh_frame`` to Python, so normal and bump maps do not perturb it here (they
-    do in ``aov``). Misses give zeros in every AOV channel, as in ``aov``. Without a nested
+    do in ``aov``). Misses give zeros in every AOV channel, as in ``aov``.
+
+    Beyond ``aov``'s types, ``exact_steps``, ``exact_nodes``, ``exact_leaves``,
+    ``exact_newton`` and ``exact_splits`` give, per pixel, the exact traversal's counts for
+    the camera ray (descent iterations, box-tree nodes visited, leaf steps, leaf steps that ran
+    Newton, leaves split because a single root could not be proven): heat maps of where the
+    exact backend spends its time. One channel each, ``name.I``. Without a nested
     integrator, ``sample()`` returns the hit mask as its validity mask (``aov`` returns false
     there, which only shows in an alpha channel or a parent's ``name.A``). JIT variants only.
 
@@ -84,6 +96,14 @@ class ExactAOVIntegratorBase:
         spec = {"type": "aov", **dict(children)}
         if "aovs" in props:
             spec["aovs"] = props["aovs"]
+        # The traversal-statistics types are this integrator's own: aov.cpp parses the rest.
+        own = []
+        if isinstance(spec.get("aovs"), str):
+            tokens = [t for t in spec["aovs"].replace(" ", ",").split(",") if t]
+            own = [t.split(":")[1] in STATISTIC_TYPES for t in tokens if t.count(":") == 1]
+            spec["aovs"] = ",".join(t for t in tokens
+                                    if not (t.count(":") == 1 and
+                                            t.split(":")[1] in STATISTIC_TYPES))
         # aov.cpp reads past the end of a token without a type (it crashes): refuse such a
         # string first, unless aov.cpp rejects the properties before it parses the string.
         if isinstance(spec.get("aovs"), str) and all(
@@ -100,16 +120,28 @@ class ExactAOVIntegratorBase:
         width = (RGBA * len(children) + sum(len(i.aov_names()) for _, i in children)
                  + sum(AOV_WIDTHS[kind] for kind in self.aov_types))
         assert width == len(self._aov.aov_names()), "out of step with aov.cpp"
+        self._names = list(self._aov.aov_names())
+        if any(own):
+            # Insert the statistics where their tokens stood among the AOVs.
+            items = _tokens(props["aovs"])
+            head, rest = self._names[:width - sum(AOV_WIDTHS[k] for k in self.aov_types)], \
+                self._names[width - sum(AOV_WIDTHS[k] for k in self.aov_types):]
+            names, types = [], []
+            for name, kind in ((item[0], item[1]) for item in items):
+                if kind in STATISTIC_TYPES:
+                    names.append(f"{name}.I")
+                else:
+                    names += rest[:AOV_WIDTHS[kind]]
+                    rest = rest[AOV_WIDTHS[kind]:]
+                types.append(kind)
+            self._names, self.aov_types = head + names, types
 
     def aov_names(self):
-        return list(self._aov.aov_names())
+        return list(self._names)
 
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
-        if self._in_base_render:
-            # The base call below re-enters through Mitsuba's trampoline once; this call
-            # reaches the C++ ``SamplingIntegrator::render``.
-            return mi.SamplingIntegrator.render(self, scene, sensor, seed, spp, develop,
-                                                evaluate)
+        if self._in_base_render:   # the base call below, re-entering (see base_render)
+            return base_render(self, scene, sensor, seed, spp, develop, evaluate)
         if isinstance(sensor, int):
             sensor = scene.sensors()[sensor]
 
@@ -119,13 +151,7 @@ class ExactAOVIntegratorBase:
 
         # ---- The AOV pass (all of aov_names(), the nested integrators sampled too, so
         #      the film holds what aov's film holds) ----
-        ExactGeometry.of(scene)  # build the exact geometry before anything is traced
-        self._in_base_render = True
-        try:
-            image = mi.SamplingIntegrator.render(self, scene, sensor, seed, spp, develop,
-                                                 evaluate)
-        finally:
-            self._in_base_render = False
+        image = base_render(self, scene, sensor, seed, spp, develop, evaluate)
         if not develop:
             return mi.TensorXf()
 
@@ -139,7 +165,8 @@ class ExactAOVIntegratorBase:
 
     def sample(self, scene, sampler, ray, medium=None, active=True):
         active = mi.Bool(active)
-        si = ExactGeometry.of(scene).ray_intersect(ray, active)
+        stats = {} if any(kind in STATISTIC_TYPES for kind in self.aov_types) else None
+        si = ExactGeometry.of(scene).ray_intersect(ray, active, stats)
         hit = si.is_valid()
         si = dr.select(hit, si, dr.zeros(mi.SurfaceInteraction3f))  # misses: all zeros
         valid = active & hit
@@ -188,6 +215,8 @@ class ExactAOVIntegratorBase:
                 channels += [duv.x, duv.y]
             elif kind == "prim_index":
                 channels.append(mi.Float(si.prim_index))
+            elif kind in STATISTIC_TYPES:
+                channels.append(mi.Float(stats[STATISTIC_TYPES[kind]]))
             else:  # shape_index: the shape's registry id, as aov.cpp's JIT branch
                 channels.append(mi.Float(dr.reinterpret_array(mi.UInt32, si.shape)))
         return L, mask, rgba + inner_aovs + channels

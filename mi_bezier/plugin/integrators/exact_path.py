@@ -6,7 +6,7 @@ import drjit as dr
 import mitsuba as mi
 
 from ..variants import variant_class
-from .geometry import ExactGeometry, mis_weight
+from .geometry import ExactGeometry, base_render, mis_weight
 
 
 class ExactPathIntegratorBase:
@@ -42,6 +42,10 @@ class ExactPathIntegratorBase:
             raise ValueError("exact_path: max_depth must be >= -1 and rr_depth > 0")
         # Mitsuba's convention: -1 means no limit.
         self.max_depth = 0xFFFFFFFF if self.max_depth == -1 else self.max_depth
+
+    def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
+        """Mitsuba's render, after building the scene's exact geometry."""
+        return base_render(self, scene, sensor, seed, spp, develop, evaluate)
 
     @dr.syntax
     def sample(self, scene, sampler, ray, medium=None, active=True):

@@ -15,6 +15,7 @@ import mitsuba as mi
 import numpy as np
 
 from ...exact import ExactIntersector
+from ...exact.kernel import STATISTICS
 from .. import records
 from ..shape import build_apart, is_bezier
 
@@ -78,15 +79,24 @@ class ExactGeometry:
     def _generations(self):
         return tuple(s.generation for s in self.beziers)
 
-    def ray_intersect(self, ray, active=True):
-        """Nearest surface interaction along ``ray`` (``mi.SurfaceInteraction3f``)."""
+    def ray_intersect(self, ray, active=True, stats=None):
+        """Nearest surface interaction along ``ray`` (``mi.SurfaceInteraction3f``).
+
+        Args:
+            stats: ``None``, or a dict that receives the exact query's per-ray traversal counts
+                (see :meth:`~mi_bezier.exact.ExactIntersector.intersect`; zeros without Bézier
+                shapes).
+        """
         active = mi.Bool(active)
         si = self.others.ray_intersect(ray, mi.RayFlags.All, False, active)
         if self.exact is None:
+            if stats is not None:
+                stats.update({name: dr.zeros(mi.UInt32, dr.width(si.t))
+                              for name in STATISTICS})
             return si
         ray_b = mi.Ray3f(ray)
         ray_b.maxt = dr.minimum(ray.maxt, si.t)
-        valid, t, uv, patch = self.exact.intersect(ray_b, active)
+        valid, t, uv, patch = self.exact.intersect(ray_b, active, stats)
         valid, patch = mi.Bool(valid), mi.UInt32(patch)
         for k, shape in enumerate(self.beziers):
             lo, hi = int(self.patch_offsets[k]), int(self.patch_offsets[k + 1])
@@ -112,6 +122,27 @@ class ExactGeometry:
             offset = dr.select(ds.emitter == mi.EmitterPtr(emitter), length, offset)
         ray.maxt = dr.maximum(ray.maxt - offset, 0.0)
         return ray
+
+
+def base_render(integrator, scene, sensor, seed, spp, develop, evaluate):
+    """Mitsuba's own ``SamplingIntegrator.render`` for a Python integrator that overrides
+    ``render()``, after building the scene's exact geometry (so nothing is built while the
+    render is being traced).
+
+    Calling the base from the override re-enters the override once through Mitsuba's
+    trampoline; the override must then call this function again, which sends the call on to
+    the C++ base (``integrator._in_base_render`` tells the two calls apart).
+    """
+    if getattr(integrator, "_in_base_render", False):
+        return mi.SamplingIntegrator.render(integrator, scene, sensor, seed, spp, develop,
+                                            evaluate)
+    ExactGeometry.of(scene)
+    integrator._in_base_render = True
+    try:
+        return mi.SamplingIntegrator.render(integrator, scene, sensor, seed, spp, develop,
+                                            evaluate)
+    finally:
+        integrator._in_base_render = False
 
 
 def mis_weight(pdf_a, pdf_b):
