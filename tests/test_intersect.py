@@ -547,3 +547,34 @@ def test18_builds_for_every_model_and_flat_patches(variant_llvm_ad_rgb, offset):
     valid, t, _, _ = ExactIntersector(P).intersect(ray)
     assert bool(valid[0])
     assert float(t[0]) == pytest.approx(1.3, abs=1e-5 + 1e-6 * offset)  # float32 at offset
+
+
+@pytest.mark.parametrize("count", [1, 2, 3, 4, 5, 17, 300])
+def test19_tree_reaches_every_leaf_once(count):
+    """The box tree over the patches (built top-down) reaches every leaf exactly once from the
+    root, for patch counts around the node width; its rays agree with the reference."""
+    from mi_bezier.exact.build import EMPTY, LEAF_BIT, LEAF_MASK
+    rng = np.random.default_rng(count)
+    base = plane_patch()[0]
+    cp = np.stack([base * rng.uniform(0.2, 1.0) + rng.uniform(-5, 5, 3) for _ in range(count)])
+    cp[..., 2] += 0.3 * np.sin(cp[..., 0])                        # a little curvature
+    tree = ExactIntersector(cp).tree
+    refs = tree.node_q.reshape(-1, 16)[:, 12:16]
+    seen, stack = [], [tree.root]
+    while stack:
+        for r in refs[stack.pop()]:
+            if r == EMPTY:
+                continue
+            if r & LEAF_BIT:
+                seen.append(int(r & LEAF_MASK))
+            else:
+                stack.append(int(r))
+    assert sorted(seen) == list(range(tree.leaf_count))
+    o, d = camera_rays(cp, 1000, count)
+    valid, t, uv, _ = trace(ExactIntersector(cp), o, d)
+    ref = reference.intersect(cp, o, d)
+    # Roots up to BORDER_MARGIN past a patch's open border count as hits (so that rays at a
+    # shared edge find a side); with 300 patches' open borders a ray may graze one.
+    at_border = valid & ~ref["hit"] & np.any((uv < 1e-4) | (uv > 1 - 1e-4), axis=1)
+    ref["ambiguous"] = ref["ambiguous"] | at_border
+    compare(f"{count} patches", cp, o, d, valid, t, ref, excuse_grazing=0.01)

@@ -3,7 +3,7 @@
 The patches are split by de Casteljau (:func:`~mi_bezier.core.subdivision.subdivide`) until
 every sub-patch is flat relative to its own size. The sub-patches (leaves) sit in a 4-wide box
 tree: the quadtree of the split under each patch, and a 4-wide BVH over the patches built
-bottom-up on the Morton order of their centres. Everything here is numpy (float64 where bounds
+top-down by median splits (:func:`_top_tree`). Everything here is numpy (float64 where bounds
 are computed, float32 where they are stored, always rounded outwards); the kernel that reads
 the result is :mod:`mi_bezier.exact.kernel`.
 
@@ -153,32 +153,13 @@ def _flatten(cp, h):
         ch = h.first_child[nodes][:, None] + np.arange(4)
         depth_below[nodes] = 1 + depth_below[ch].max(axis=1)
 
-    # ---- Top level: group patch roots four by four along the Morton order ----
+    # ---- Top level: a 4-wide tree over the patch roots, split top-down at medians ----
     roots = np.arange(N)
-    centre = 0.5 * (h.bbox_min[roots] + h.bbox_max[roots])
-    order = np.argsort(_morton(centre), kind="stable")
-    items_ref = ref[roots][order]
-    items_lo, items_hi = lo32[roots][order], hi32[roots][order]
-    top_levels = 0
-    next_id = inner.size
-    while True:
-        count = items_ref.size
-        groups = (count + 3) // 4
-        pad = 4 * groups - count
-        r = np.concatenate([items_ref, np.full(pad, EMPTY, np.uint64)]).reshape(groups, 4)
-        lo = np.concatenate([items_lo, np.full((pad, 3), np.inf, np.float32)]).reshape(
-            groups, 4, 3)
-        hi = np.concatenate([items_hi, np.full((pad, 3), -np.inf, np.float32)]).reshape(
-            groups, 4, 3)
-        boxes.append(np.concatenate([lo.transpose(0, 2, 1), hi.transpose(0, 2, 1)], axis=1))
-        refs.append(r)
-        top_levels += 1
-        items_ref = (next_id + np.arange(groups)).astype(np.uint64)
-        items_lo, items_hi = lo.min(axis=1), hi.max(axis=1)
-        next_id += groups
-        if groups == 1:
-            break
-    root = next_id - 1
+    top_box, top_ref, top_levels = _top_tree(ref[roots], lo32[roots], hi32[roots],
+                                             h.bbox_min[roots], h.bbox_max[roots], inner.size)
+    boxes.append(top_box)
+    refs.append(top_ref)
+    root = inner.size                                   # the first node of the top tree
     node_box = np.concatenate(boxes).astype(np.float32)                       # (M, 6, 4)
     node_ref = np.concatenate(refs).astype(np.uint32)                         # (M, 4)
     # Nearest-first pushes at most three entries per level.
@@ -199,6 +180,111 @@ def _flatten(cp, h):
         patch_cp=patches.flat_buffer(cp),
         patch_scale=patch_math.normal_scale(cp).astype(np.float32),
         root=int(root), stack_size=int(stack_size))
+
+
+def _top_tree(item_ref, item_lo, item_hi, box_min, box_max, first_id):
+    """A 4-wide tree over items (the patches' roots), built top-down, vectorized per level.
+
+    Each node's items are sorted along the longest axis of their centres and split at the
+    median, and each half again along its own longest axis: four children per node, which are
+    items (a single one) or nodes of the next level. Breadth-first node ids from
+    ``first_id``; the root is ``first_id``. (Grouping consecutive items along a Morton curve,
+    the earlier scheme, made loose boxes wherever the curve jumps: on a 100k-patch terrain rays
+    visited 2.5 times the nodes of a root-to-leaf path.)
+
+    Args:
+        item_ref: ``(N,)`` references of the items.
+        item_lo, item_hi: ``(N, 3)`` float32 boxes of the items (stored as they are).
+        box_min, box_max: ``(N, 3)`` float64 boxes (their centres order the split).
+        first_id: id of the root node.
+
+    Returns:
+        ``(boxes (M, 6, 4) float32, refs (M, 4) uint64, levels)``.
+    """
+    centre = 0.5 * (box_min + box_max)
+    order = np.arange(item_ref.size)
+    start, count = np.zeros(1, np.int64), np.array([item_ref.size], np.int64)
+    boxes, refs, levels, next_id = [], [], 0, first_id + 1
+    while start.size:
+        # Two rounds of median splits: halves, then quarters (sub-ranges of ``order``).
+        parts = [(start, count)]
+        for _ in range(2):
+            new = []
+            for s0, c0 in parts:
+                order = _sort_ranges(order, s0, c0, centre)
+                left = (c0 + 1) // 2
+                new += [(s0, left), (s0 + left, c0 - left)]
+            parts = new
+        # A node of 2 or 3 items gets them directly (halving cannot leave it with empty
+        # quarters and nodes of one item).
+        small = count <= 4
+        ranges = []
+        for k, (s0, c0) in enumerate(parts):
+            s_small = start + np.minimum(k, count)
+            c_small = (k < count).astype(np.int64)
+            ranges.append((np.where(small, s_small, s0), np.where(small, c_small, c0)))
+        node_refs = np.full((start.size, 4), EMPTY, np.uint64)
+        node_lo = np.full((start.size, 4, 3), np.inf, np.float32)
+        node_hi = np.full((start.size, 4, 3), -np.inf, np.float32)
+        child_start, child_count = [], []
+        for k, (s0, c0) in enumerate(ranges):
+            single = c0 == 1
+            node_refs[single, k] = item_ref[order[s0[single]]]
+            nonempty = c0 > 0
+            lo, hi = _range_bounds(order, s0[nonempty], c0[nonempty], item_lo, item_hi)
+            node_lo[nonempty, k], node_hi[nonempty, k] = lo, hi
+        # Children that are nodes, numbered node by node, child by child.
+        is_node = np.stack([c0 > 1 for _, c0 in ranges], axis=1)           # (S, 4)
+        ids = next_id + np.cumsum(is_node.reshape(-1)).reshape(is_node.shape) - 1
+        node_refs[is_node] = ids[is_node].astype(np.uint64)
+        next_id += int(is_node.sum())
+        child_start = np.stack([s0 for s0, _ in ranges], axis=1)[is_node]
+        child_count = np.stack([c0 for _, c0 in ranges], axis=1)[is_node]
+        boxes.append(np.concatenate([node_lo.transpose(0, 2, 1), node_hi.transpose(0, 2, 1)],
+                                    axis=1))
+        refs.append(node_refs)
+        levels += 1
+        start, count = child_start, child_count
+    return np.concatenate(boxes), np.concatenate(refs), levels
+
+
+def _sort_ranges(order, start, count, centre):
+    """``order`` with each range ``[start, start + count)`` sorted along the longest axis of
+    its items' centres (ranges are disjoint; items outside them keep their place)."""
+    if start.size == 0:
+        return order
+    keep = count > 1
+    start, count = start[keep], count[keep]
+    if start.size == 0:
+        return order
+    member = np.repeat(np.arange(start.size), count)
+    position = _positions(start, count)
+    points = centre[order[position]]
+    offsets = np.concatenate([[0], np.cumsum(count)[:-1]])
+    axis = np.argmax(np.maximum.reduceat(points, offsets) - np.minimum.reduceat(points, offsets),
+                     axis=1)
+    key = points[np.arange(position.size), axis[member]]
+    ranked = np.lexsort((key, member))
+    order = order.copy()
+    order[position] = order[position[ranked]]
+    return order
+
+
+def _positions(start, count):
+    """The concatenated ranges ``[start, start + count)``, vectorized."""
+    total = int(count.sum())
+    offsets = np.repeat(start - np.concatenate([[0], np.cumsum(count)[:-1]]), count)
+    return np.arange(total) + offsets
+
+
+def _range_bounds(order, start, count, lo, hi):
+    """Union boxes of the items of each (non-empty) range of ``order``."""
+    if start.size == 0:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
+    position = _positions(start, count)
+    offsets = np.concatenate([[0], np.cumsum(count)[:-1]])
+    return (np.minimum.reduceat(lo[order[position]], offsets),
+            np.maximum.reduceat(hi[order[position]], offsets))
 
 
 def _quantize_nodes(node_box, node_ref):
@@ -280,15 +366,3 @@ def _leaf_obbs(pts, diag):
     out[:, :2, 3] = lo32[:, :2]
     out[:, 2] = np.stack([hi32[:, 0], hi32[:, 1], lo32[:, 2], hi32[:, 2]], axis=1)
     return np.ascontiguousarray(out.reshape(-1))
-
-
-def _morton(points):
-    """30-bit Morton codes of points in their bounding cube (one scale for all axes, so that a
-    thin axis does not scramble the order of the others)."""
-    lo, hi = points.min(0), points.max(0)
-    q = ((points - lo) / max(float((hi - lo).max()), 1e-300) * 1023).astype(np.uint64)
-    code = np.zeros(points.shape[0], np.uint64)
-    for bit in range(10):
-        for axis in range(3):
-            code |= ((q[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
-    return code
