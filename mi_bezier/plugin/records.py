@@ -35,8 +35,8 @@ def preliminary_intersection(hit, shape) -> "mi.PreliminaryIntersection3f":
     return pi
 
 
-def surface_interaction(shape, ray, pi, ray_flags=mi.RayFlags.All, active=True):
-    """The complete ``mi.SurfaceInteraction3f`` of an exact ``pi`` on a ``bezier`` shape.
+def surface_interaction(source, ray, pi, ray_flags=mi.RayFlags.All, active=True):
+    """The complete ``mi.SurfaceInteraction3f`` of an exact ``pi`` on Bézier patches.
 
     Geometry comes from the patch itself at ``pi.prim_uv`` (gathered from the shape's
     differentiable ``control_points`` and its ``to_world``): ``p = S(u, v)``; ``n`` the unit
@@ -51,7 +51,11 @@ def surface_interaction(shape, ray, pi, ray_flags=mi.RayFlags.All, active=True):
     ``t = inf``, a null shape, ``wi = -ray.d`` and zero geometry, as Mitsuba's records.
 
     Args:
-        shape: the ``bezier`` shape.
+        source: where ``pi.prim_index`` points: a ``bezier`` shape, or the patches of several
+            (:class:`~mi_bezier.plugin.integrators.geometry.ScenePatches`). It provides
+            ``world_control_points(index, active)``, ``normal_scale_buffer()``,
+            ``normal_sign(index)`` (``±1``, a number or ``mi.Float``), ``shape_pointer(index)``
+            and ``local_index(index)`` (the ``prim_index`` to report).
         ray: the ``mi.Ray3f`` that gave ``pi``.
         pi: its ``mi.PreliminaryIntersection3f`` (from the shape's exact routine).
         ray_flags: ``mi.RayFlags`` (an ``int`` works too).
@@ -70,12 +74,13 @@ def surface_interaction(shape, ray, pi, ray_flags=mi.RayFlags.All, active=True):
 
     with dr.suspend_grad(when=has(mi.RayFlags.DetachShape)):
         index = dr.select(active, pi.prim_index, 0)
-        P = shape.world_control_points(index, active)
-        scale = dr.gather(mi.Float, shape.normal_scale_buffer(), index, active)
+        P = source.world_control_points(index, active)
+        scale = dr.gather(mi.Float, source.normal_scale_buffer(), index, active)
         u, v = dr.clip(pi.prim_uv.x, 0.0, 1.0), dr.clip(pi.prim_uv.y, 0.0, 1.0)
         S, S_u, S_v, n = patches.surface(P, u, v, scale)
-        if shape.has_flipped_normals():
-            n = -n
+        sign = source.normal_sign(index)
+        if not (isinstance(sign, float) and sign == 1.0):
+            n = n * sign
 
         # Lanes without a hit get the zero record Mitsuba's vcall through a null ``pi.shape``
         # gives. The shading frame is ``n`` alone here (``s = t = 0``), as in Mitsuba's shapes;
@@ -96,8 +101,8 @@ def surface_interaction(shape, ray, pi, ray_flags=mi.RayFlags.All, active=True):
             si.dn_du = dr.select(active, dn_du, 0.0)
             si.dn_dv = dr.select(active, dn_dv, 0.0)
 
-    si.prim_index = dr.select(active, pi.prim_index, 0)
-    si.shape = dr.select(active, mi.ShapePtr(shape), dr.zeros(mi.ShapePtr))
+    si.prim_index = dr.select(active, source.local_index(index), 0)
+    si.shape = dr.select(active, source.shape_pointer(index), dr.zeros(mi.ShapePtr))
     si.instance = dr.zeros(mi.ShapePtr)
     # SurfaceInteraction::finalize_surface_interaction (interaction.h, Mitsuba 3.9.1).
     si.time = ray.time

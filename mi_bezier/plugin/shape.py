@@ -169,6 +169,22 @@ class BezierShapeBase:
         return patches.gather(mi.Point3f, self._control_points_param.array,
                               mi.UInt32(patch_index), active, self._to_world)
 
+    def normal_sign(self, patch_index=None):
+        """``-1.0`` with ``flip_normals``, else ``1.0`` (for :mod:`~mi_bezier.plugin.records`)."""
+        return -1.0 if self.has_flipped_normals() else 1.0
+
+    def shape_pointer(self, patch_index=None):
+        """This shape as an ``mi.ShapePtr`` (for :mod:`~mi_bezier.plugin.records`)."""
+        return mi.ShapePtr(self)
+
+    def local_index(self, patch_index):
+        """The ``prim_index`` of a patch of this shape: the patch itself."""
+        return patch_index
+
+    def control_points_grad_enabled(self) -> bool:
+        """Whether gradients are tracked on the ``control_points`` parameter."""
+        return dr.grad_enabled(self._control_points_param)
+
     def normal_scale_buffer(self):
         """Each patch's :func:`~mi_bezier.core.patch.normal_scale` in world space
         (``mi.Float``)."""

@@ -14,6 +14,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from ...core.patch import normal_scale
+from ...core.patches import flat_buffer as patches_buffer, gather as gather_points
 from ...exact import ExactIntersector
 from ...exact.kernel import STATISTICS
 from .. import records
@@ -75,6 +77,9 @@ class ExactGeometry:
             self.exact = build_apart(lambda: ExactIntersector(world))
         if self.exact is not None:
             self.exact.prepare(dr.backend_v(mi.Float))  # upload before any tracing
+        #: The patches of all Bézier shapes as one record source (several shapes only).
+        self.patches = ScenePatches(self.beziers, self.patch_offsets) \
+            if len(self.beziers) > 1 else None
 
     def _generations(self):
         return tuple(s.generation for s in self.beziers)
@@ -98,6 +103,12 @@ class ExactGeometry:
         ray_b.maxt = dr.minimum(ray.maxt, si.t)
         valid, t, uv, patch = self.exact.intersect(ray_b, active, stats)
         valid, patch = mi.Bool(valid), mi.UInt32(patch)
+        if self.patches is not None and not any(s.control_points_grad_enabled()
+                                                for s in self.beziers):
+            # One record for all shapes, from the scene's buffers (no gradients needed).
+            pi = records.preliminary_intersection((valid, t, uv, patch), None)
+            return dr.select(valid, records.surface_interaction(
+                self.patches, ray, pi, mi.RayFlags.All, valid), si)
         for k, shape in enumerate(self.beziers):
             lo, hi = int(self.patch_offsets[k]), int(self.patch_offsets[k + 1])
             mine = valid & (patch >= lo) & (patch < hi) if len(self.beziers) > 1 else valid
@@ -122,6 +133,45 @@ class ExactGeometry:
             offset = dr.select(ds.emitter == mi.EmitterPtr(emitter), length, offset)
         ray.maxt = dr.maximum(ray.maxt - offset, 0.0)
         return ray
+
+
+class ScenePatches:
+    """The patches of several ``bezier`` shapes, numbered as in the scene's exact structure,
+    as a record source for :func:`~mi_bezier.plugin.records.surface_interaction` (detached:
+    the differentiable per-shape path serves shapes whose control points track gradients).
+
+    Args:
+        shapes: the Bézier shapes, in the order of ``offsets``.
+        offsets: ``(len(shapes) + 1,)`` first global patch of each shape.
+    """
+
+    def __init__(self, shapes, offsets):
+        world = np.concatenate([s.control_points_world for s in shapes])
+        counts = np.diff(offsets)
+        owner = np.repeat(np.arange(len(shapes)), counts).astype(np.uint32)
+        self._points = mi.Float(patches_buffer(world))
+        self._scale = mi.Float(normal_scale(world).astype(np.float32))
+        self._sign = mi.Float(np.repeat([s.normal_sign() for s in shapes], counts)
+                              .astype(np.float32))
+        self._owner = mi.UInt32(owner)
+        self._first = mi.UInt32(np.asarray(offsets[:-1], dtype=np.uint32)[owner])
+        self._shapes = mi.ShapePtr(list(shapes))
+
+    def world_control_points(self, patch_index, active=True):
+        return gather_points(mi.Point3f, self._points, patch_index, active)
+
+    def normal_scale_buffer(self):
+        return self._scale
+
+    def normal_sign(self, patch_index):
+        return dr.gather(mi.Float, self._sign, patch_index)
+
+    def shape_pointer(self, patch_index):
+        return dr.gather(mi.ShapePtr, self._shapes, dr.gather(mi.UInt32, self._owner,
+                                                               patch_index))
+
+    def local_index(self, patch_index):
+        return patch_index - dr.gather(mi.UInt32, self._first, patch_index)
 
 
 def base_render(integrator, scene, sensor, seed, spp, develop, evaluate):
