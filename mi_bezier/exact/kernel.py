@@ -618,16 +618,6 @@ def _sub_rect(sub, T):
                    side=T.Float(T.UInt32(1) << (MAX_SUB_DEPTH - depth)) * unit)
 
 
-@dr.syntax
-def _restrict(q, active, rect):
-    """The net of the sub-rectangle ``rect`` of the leaf net ``q``, where ``active``."""
-    qx, qy, qz = list(q.x), list(q.y), list(q.z)
-    if active:
-        qx, qy, qz = (patch_math.restrict_net(c, rect.a_u, rect.a_u + rect.side, rect.a_v,
-                                              rect.a_v + rect.side) for c in (qx, qy, qz))
-    return Net(qx, qy, qz)
-
-
 def _newton_step(qx, qy, u, v):
     """One damped Newton step on ``F``; returns ``(u, v, |step|)``."""
     Fx, Fy, Fux, Fuy, Fvx, Fvy = _eval_2d(qx, qy, u, v)
