@@ -251,18 +251,15 @@ def _top_tree(item_ref, item_lo, item_hi, box_min, box_max, first_id):
 def _sort_ranges(order, start, count, centre):
     """``order`` with each range ``[start, start + count)`` sorted along the longest axis of
     its items' centres (ranges are disjoint; items outside them keep their place)."""
-    if start.size == 0:
-        return order
     keep = count > 1
     start, count = start[keep], count[keep]
     if start.size == 0:
         return order
-    member = np.repeat(np.arange(start.size), count)
-    position = _positions(start, count)
+    position, offsets = _positions(start, count)
     points = centre[order[position]]
-    offsets = np.concatenate([[0], np.cumsum(count)[:-1]])
     axis = np.argmax(np.maximum.reduceat(points, offsets) - np.minimum.reduceat(points, offsets),
                      axis=1)
+    member = np.repeat(np.arange(start.size), count)
     key = points[np.arange(position.size), axis[member]]
     ranked = np.lexsort((key, member))
     order = order.copy()
@@ -271,18 +268,17 @@ def _sort_ranges(order, start, count, centre):
 
 
 def _positions(start, count):
-    """The concatenated ranges ``[start, start + count)``, vectorized."""
-    total = int(count.sum())
-    offsets = np.repeat(start - np.concatenate([[0], np.cumsum(count)[:-1]]), count)
-    return np.arange(total) + offsets
+    """The concatenated ranges ``[start, start + count)``, and where each range begins in
+    that concatenation (for ``reduceat``)."""
+    offsets = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64)
+    return np.arange(int(count.sum())) + np.repeat(start - offsets, count), offsets
 
 
 def _range_bounds(order, start, count, lo, hi):
     """Union boxes of the items of each (non-empty) range of ``order``."""
     if start.size == 0:
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
-    position = _positions(start, count)
-    offsets = np.concatenate([[0], np.cumsum(count)[:-1]])
+    position, offsets = _positions(start, count)
     return (np.minimum.reduceat(lo[order[position]], offsets),
             np.maximum.reduceat(hi[order[position]], offsets))
 

@@ -91,7 +91,7 @@ class BezierShapeBase:
             else np.eye(4)
         if not np.allclose(matrix[3], [0, 0, 0, 1]):
             raise ValueError(f"{self._where}: to_world must be affine (no projection)")
-        world = control_points @ matrix[:3, :3].T + matrix[:3, 3]
+        world = _transform(control_points, matrix)
         max_error = props.get("max_error", None)
         if max_error is None:
             max_error = default_max_error(world)
@@ -109,7 +109,7 @@ class BezierShapeBase:
         self.control_points = control_points
         #: ``(N, 4, 4, 3)`` float64 control points in world space.
         self.control_points_world = world
-        #: The :class:`~mi_bezier.tessellation.Tessellation` behind the triangles.
+        #: The :class:`~mi_bezier.mesh.tessellation.Tessellation` behind the triangles.
         self.tessellation = mesh
         #: ``(F,)`` int32: the patch of each triangle.
         self.face_patch_index = mesh.face_patch_index
@@ -241,7 +241,8 @@ class BezierShapeBase:
 
         Vertex positions and normals are re-evaluated on the new patches at the vertices' own
         ``(patch, u, v)`` — differentiably, so gradients flow from any integrator to the
-        control points — and the exact intersector is rebuilt. The triangle topology stays
+        control points — and the exact intersector is rebuilt at the next exact query (so is
+        a scene's, see ``generation``). The triangle topology stays
         that of the first tessellation: after large changes its ``max_error`` guarantee no
         longer holds (load the shape again for a new certified mesh).
         """
@@ -255,8 +256,7 @@ class BezierShapeBase:
             raise ValueError(f"{self._where}: control_points must keep the shape "
                              f"{self.control_points.shape}")
         detached = patches.validate(np.array(dr.detach(value)), self._where)
-        M = self._to_world
-        world = detached @ M[:3, :3].T + M[:3, 3]
+        world = _transform(detached, self._to_world)
         if self._weld is None:
             self._weld = _weld_sources(self.tessellation.positions)
         self.control_points, self.control_points_world = detached, world
@@ -307,6 +307,11 @@ def build_apart(build):
     return result["value"]
 
 
+def _transform(control_points, matrix):
+    """Control points mapped by the affine ``(4, 4)`` ``matrix`` (float64)."""
+    return control_points @ matrix[:3, :3].T + matrix[:3, 3]
+
+
 def _tensor(control_points):
     """Control points as the variant's ``mi.TensorXf`` of shape ``(N, 4, 4, 3)``."""
     return mi.TensorXf(control_points.astype(np.float32).reshape(-1), shape=control_points.shape)
@@ -333,7 +338,8 @@ def _surface_at_vertices(shape, tessellation, weld):
 
 
 def fill_mesh_buffers(mesh, tessellation) -> None:
-    """Copy a :class:`~mi_bezier.tessellation.Tessellation` into the buffers of a ``mi.Mesh``.
+    """Copy a :class:`~mi_bezier.mesh.tessellation.Tessellation` into the buffers of a
+    ``mi.Mesh``.
 
     The mesh must have been created with matching vertex and face counts (and with vertex
     normals and texture coordinates, if it is to carry them).

@@ -58,7 +58,6 @@ class ExactGeometry:
         if len(set(keys)) != len(keys):
             keys = [f"shape_{k}" for k in range(len(others))]
         self.others = mi.load_dict({"type": "scene", **dict(zip(keys, others))})
-        self.has_others = len(others) > 0
         #: (emitter, offset) of the area emitters that sit on Bézier shapes.
         self.bezier_emitters = [(s.emitter(), EMITTER_OFFSET_FACTOR * s.tessellation.max_error)
                                 for s in self.beziers if s.emitter() is not None]
@@ -70,16 +69,16 @@ class ExactGeometry:
         self.patch_offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         #: One exact intersector over the patches of every Bézier shape (``None`` if none).
         self.exact = None
+        #: The patches of all Bézier shapes as one record source (several shapes only).
+        self.patches = None
         if len(self.beziers) == 1:
             self.exact = self.beziers[0].exact_intersector()
         elif self.beziers:
             world = np.concatenate([s.control_points_world for s in self.beziers])
             self.exact = build_apart(lambda: ExactIntersector(world))
+            self.patches = ScenePatches(self.beziers, self.patch_offsets, world)
         if self.exact is not None:
             self.exact.prepare(dr.backend_v(mi.Float))  # upload before any tracing
-        #: The patches of all Bézier shapes as one record source (several shapes only).
-        self.patches = ScenePatches(self.beziers, self.patch_offsets) \
-            if len(self.beziers) > 1 else None
 
     def _generations(self):
         return tuple(s.generation for s in self.beziers)
@@ -143,10 +142,10 @@ class ScenePatches:
     Args:
         shapes: the Bézier shapes, in the order of ``offsets``.
         offsets: ``(len(shapes) + 1,)`` first global patch of each shape.
+        world: ``(offsets[-1], 4, 4, 3)`` their world-space control points, concatenated.
     """
 
-    def __init__(self, shapes, offsets):
-        world = np.concatenate([s.control_points_world for s in shapes])
+    def __init__(self, shapes, offsets, world):
         counts = np.diff(offsets)
         owner = np.repeat(np.arange(len(shapes)), counts).astype(np.uint32)
         self._points = mi.Float(patches_buffer(world))
