@@ -117,9 +117,9 @@ def test03_direct_light_matches_native(variant_llvm_ad_rgb, texture):
 @pytest.mark.parametrize("shape,max_error", [("ridge", 1e-4), ("valley", 0.02)])
 def test04_area_light_on_patch(variant_llvm_ad_rgb, shape, max_error):
     """A Bézier patch emitter above a diffuse floor: the floor's brightness under `exact_path`
-    matches native `path` (the emitter sampled on its triangles, shadow rays tested against
-    the exact surface, which must not block its own light — the coarse valley's triangles lie
-    above its surface, so shadow rays towards them cross it)."""
+    matches native `path` (there the emitter is its triangles; `exact_path` samples it on the
+    exact surface, which must not block its own light — the coarse valley's triangles lie
+    above its surface, 2 % of the brightness is the tolerance for that difference)."""
     from test_integrators import bezier
     lamp = bezier(shape, flip_normals=True, max_error=max_error,
                   to_world=mi.ScalarTransform4f().translate([0, 0, 1.5]).scale([0.5, 0.5, 0.5]),

@@ -71,7 +71,7 @@ class ExactPathIntegratorBase:
 
             # ---- Emission of what the ray hit (MIS against emitter sampling) ----
             ds = mi.DirectionSample3f(scene, si=si, ref=prev_si)
-            em_pdf = scene.pdf_emitter_direction(prev_si, ds, ~prev_bsdf_delta)
+            em_pdf = geometry.emitters.pdf_direction(prev_si, si, ds, ~prev_bsdf_delta)
             mis_bsdf = mis_weight(prev_bsdf_pdf, em_pdf)
             visible = active & ~(hide_emitters & (depth == 0))
             L += dr.select(visible, beta * mis_bsdf * ds.emitter.eval(si, visible), 0.0)
@@ -80,12 +80,11 @@ class ExactPathIntegratorBase:
             active &= si.is_valid() & (depth + 1 < max_depth)
             bsdf = si.bsdf(ray)
 
-            # ---- Emitter sampling, visibility against the exact geometry ----
+            # ---- Emitter sampling (Bézier emitters on their exact surface), exact visibility ----
             active_em = active & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-            ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), False,
-                                                           active_em)
+            ds, em_weight = geometry.emitters.sample_direction(si, sampler.next_2d(), active_em)
             active_em &= ds.pdf != 0.0
-            occluded = geometry.ray_test(geometry.shadow_ray(si, ds), active_em)
+            occluded = geometry.ray_test(si.spawn_ray_to(ds.p), active_em)
             active_em &= ~occluded
             wo = si.to_local(ds.d)
             bsdf_value_em, bsdf_pdf_em = bsdf.eval_pdf(bsdf_ctx, si, wo, active_em)

@@ -20,12 +20,7 @@ from ...exact import ExactIntersector
 from ...exact.kernel import STATISTICS
 from .. import records
 from ..shape import build_apart, is_bezier
-
-#: Shadow rays towards points sampled on a Bézier emitter stop this many times its
-#: certified error short of the point: the sample lies on the triangles, within that error of
-#: the exact surface, which must not occlude its own emission.
-EMITTER_OFFSET_FACTOR = 4.0
-
+from .emitters import BezierEmitters
 
 class ExactGeometry:
     """The surfaces of a scene, with every ``bezier`` shape intersected exactly.
@@ -58,10 +53,8 @@ class ExactGeometry:
         if len(set(keys)) != len(keys):
             keys = [f"shape_{k}" for k in range(len(others))]
         self.others = mi.load_dict({"type": "scene", **dict(zip(keys, others))})
-        #: (emitter, offset) of the area emitters that sit on Bézier shapes.
-        self.bezier_emitters = [
-            (s.emitter(), EMITTER_OFFSET_FACTOR * s.tessellation.certified_error)
-            for s in self.beziers if s.emitter() is not None]
+        #: Emitter sampling, on the exact surface of the area emitters of Bézier shapes.
+        self.emitters = BezierEmitters(scene, self.beziers)
         #: The control-point versions the exact structure was built from.
         self.generations = self._generations()
         counts = [s.control_points_world.shape[0] for s in self.beziers]
@@ -124,15 +117,6 @@ class ExactGeometry:
         if self.exact is not None:
             hit |= mi.Bool(self.exact.test(ray, active & ~hit))
         return hit
-
-    def shadow_ray(self, si, ds):
-        """The visibility ray from ``si`` to the emitter sample ``ds``."""
-        ray = si.spawn_ray_to(ds.p)
-        offset = mi.Float(0.0)
-        for emitter, length in self.bezier_emitters:
-            offset = dr.select(ds.emitter == mi.EmitterPtr(emitter), length, offset)
-        ray.maxt = dr.maximum(ray.maxt - offset, 0.0)
-        return ray
 
 
 class ScenePatches:
