@@ -59,7 +59,7 @@ class ExactPathIntegratorBase:
         beta = mi.Spectrum(1.0)
         eta = mi.Float(1.0)
         valid_ray = mi.Bool(False)
-        prev_si = dr.zeros(mi.SurfaceInteraction3f)
+        prev_si = dr.zeros(mi.Interaction3f)
         prev_bsdf_pdf = mi.Float(1.0)
         prev_bsdf_delta = mi.Bool(True)
         hide_emitters = mi.Bool(self.hide_emitters)
@@ -87,17 +87,20 @@ class ExactPathIntegratorBase:
             occluded = geometry.ray_test(si.spawn_ray_to(ds.p), active_em)
             active_em &= ~occluded
             wo = si.to_local(ds.d)
-            bsdf_value_em, bsdf_pdf_em = bsdf.eval_pdf(bsdf_ctx, si, wo, active_em)
+
+            # ---- BSDF value and pdf towards the emitter sample, and a BSDF sample (one
+            # call, as Mitsuba's ``path``) ----
+            bsdf_value_em, bsdf_pdf_em, bsdf_sample, bsdf_weight = bsdf.eval_pdf_sample(
+                bsdf_ctx, si, wo, sampler.next_1d(), sampler.next_2d(), active)
             mis_em = dr.select(ds.delta, 1.0, mis_weight(ds.pdf, bsdf_pdf_em))
             L += dr.select(active_em, beta * mis_em * bsdf_value_em * em_weight, 0.0)
 
-            # ---- BSDF sampling ----
-            bsdf_sample, bsdf_weight = bsdf.sample(bsdf_ctx, si, sampler.next_1d(),
-                                                   sampler.next_2d(), active)
             ray = si.spawn_ray(si.to_world(bsdf_sample.wo))
             beta *= bsdf_weight
             eta *= bsdf_sample.eta
-            prev_si = dr.detach(si, True)
+            # What the next bounce needs of this vertex (an Interaction3f, not the whole
+            # record: a smaller loop state).
+            prev_si = dr.detach(mi.Interaction3f(si), True)
             prev_bsdf_pdf = bsdf_sample.pdf
             prev_bsdf_delta = mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Delta)
 
