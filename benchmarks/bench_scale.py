@@ -10,8 +10,9 @@ is 3x the final mesh buffers + 300 MiB. Times are wall clock after a warm-up tes
 one torus (Dr.Jit's kernels compiled and traced), best and median of ``--runs`` runs; the
 machine may be shared, so compare the CPU time too.
 
-``--shape`` also loads the model as a ``bezier`` shape through ``mi.load_dict`` (the whole load,
-everything the shape keeps) and renders it (256 x 256, 4 spp, ``path``).
+``--shape`` also loads the model as a ``bezier`` shape through ``mi.load_dict`` from a float32
+``mi.TensorXf`` made before (the whole load, everything the shape keeps; wall and CPU time, peak
+memory against the same budget) and renders it (256 x 256, 4 spp, ``path``).
 
 Usage: python benchmarks/bench_scale.py [--quick] [--runs N] [--shape] [--case NAME:PATCHES]
 """
@@ -81,8 +82,7 @@ def run_case(name, patches, runs, shape):
     mesh = tessellate(cp)
     times, cpus = [time.perf_counter() - started], [time.process_time() - cpu]
     peak = (memory("VmHWM") if exact_peak else float("nan")) - base
-    buffers = sum(a.nbytes for a in (mesh.positions, mesh.normals, mesh.texcoords, mesh.faces,
-                                     mesh.face_patch_index, mesh.vertex_patch_index)) / MIB
+    buffers = _buffers(mesh)
     kept = (mesh.leaves.patch_index.nbytes + mesh.leaves.uv_min.nbytes
             + mesh.leaves.depth.nbytes + mesh.patch_depth.nbytes) / MIB
     record.update(triangles=int(mesh.faces.shape[0]), vertices=int(mesh.positions.shape[0]),
@@ -112,9 +112,9 @@ def _load_and_render(cp):
     tensor = mi.TensorXf(cp.astype(np.float32).reshape(-1), shape=cp.shape)
     exact_peak = reset_peak()
     base = memory("VmRSS")
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     shape = mi.load_dict({"type": "bezier", "control_points": tensor})
-    load = time.perf_counter() - started
+    load, load_cpu = time.perf_counter() - started, time.process_time() - cpu
     peak = (memory("VmHWM") if exact_peak else float("nan")) - base
     lo, hi = cp.reshape(-1, 3).min(0), cp.reshape(-1, 3).max(0)
     centre, extent = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
@@ -133,7 +133,15 @@ def _load_and_render(cp):
     dr.sync_thread()
     render = time.perf_counter() - started
     mean = float(np.mean(np.array(image)))
-    return dict(load_s=load, load_peak_mib=peak, render_s=render, render_mean=mean)
+    return dict(load_s=load, load_cpu_s=load_cpu, load_peak_mib=peak,
+                load_budget_ok=bool(peak <= 3 * _buffers(shape.tessellation) + 300),
+                render_s=render, render_mean=mean)
+
+
+def _buffers(mesh):
+    """MiB of a tessellation's mesh arrays."""
+    return sum(a.nbytes for a in (mesh.positions, mesh.normals, mesh.texcoords, mesh.faces,
+                                  mesh.face_patch_index, mesh.vertex_patch_index)) / MIB
 
 
 def main():
@@ -171,14 +179,15 @@ def print_rows(rows, header=True):
               "RSS before, budget = 3 x buffers + 300 MiB")
         print(f"{'model':<8} {'patches':>9} {'triangles':>10} {'best s':>7} {'median':>7} "
               f"{'cpu s':>7} {'Mtri/s':>7} {'buffers':>8} {'peak':>7} {'budget':>7}"
-              f"{'  load s  load peak  render s' if 'load_s' in rows[0] else ''}")
+              f"{'  load s   cpu s  load peak  render s' if 'load_s' in rows[0] else ''}")
     for r in rows:
         line = (f"{r['model']:<8} {r['patches']:>9} {r['triangles']:>10} "
                 f"{r['time_best_s']:>7.2f} {r['time_median_s']:>7.2f} {r['cpu_best_s']:>7.2f} "
                 f"{r['triangles'] / r['time_best_s'] / 1e6:>7.2f} {r['buffers_mib']:>7.0f}M "
                 f"{r['peak_mib']:>6.0f}M {r['budget_mib']:>6.0f}M")
         if "load_s" in r:
-            line += f"  {r['load_s']:>6.2f} {r['load_peak_mib']:>8.0f}M {r['render_s']:>9.2f}"
+            line += (f"  {r['load_s']:>6.2f} {r['load_cpu_s']:>7.2f} {r['load_peak_mib']:>8.0f}M "
+                     f"{r['render_s']:>9.2f}")
         print(line, flush=True)
 
 

@@ -231,7 +231,8 @@ def test14_degree_elevation(variant_llvm_ad_rgb, tmp_path, du, dv):
         # The corners are the original corner points exactly.
         np.testing.assert_array_equal(Q[[0, 0, 3, 3], [0, 3, 0, 3]], P[[0, 0, -1, -1], [0, -1, 0, -1]])
     shape = mi.load_dict({"type": "bezier", "filename": str(path)})
-    np.testing.assert_array_equal(shape.control_points, cubic)
+    # The shape keeps its control points in float32 (its differentiable parameter).
+    np.testing.assert_array_equal(shape.control_points, cubic.astype(np.float32))
 
 
 def test15_round_trip_exact(tmp_path):

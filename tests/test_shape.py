@@ -61,13 +61,15 @@ def test03_filename_relative_to_scene(variant_llvm_ad_rgb, tmp_path):
     (tmp_path / "scene.xml").write_text(xml)
     scene = mi.load_file(str(tmp_path / "scene.xml"))
     (shape,) = scene.shapes()
-    np.testing.assert_array_equal(shape.control_points, cp)
+    # The shape keeps the file's points rounded to float32 (its differentiable parameter).
+    assert shape.control_points.dtype == np.float64
+    np.testing.assert_array_equal(shape.control_points, cp.astype(np.float32))
     assert shape.id() == "three"
 
 
 def test04_inline_bpt_and_control_points(variant_llvm_ad_rgb):
     a = mi.load_dict({"type": "bezier", "bpt": QUAD})
-    np.testing.assert_array_equal(a.control_points, parse_bpt(QUAD))
+    np.testing.assert_array_equal(a.control_points, parse_bpt(QUAD).astype(np.float32))
     cp = np.random.default_rng(1).normal(size=(2, 4, 4, 3)).astype(np.float32)
     b = mi.load_dict({"type": "bezier", "control_points": mi.TensorXf(cp)})
     assert b.control_points.shape == (2, 4, 4, 3) and b.control_points.dtype == np.float64
@@ -331,3 +333,56 @@ def test17_not_merged_with_meshes_of_the_same_material(variant_llvm_ad_rgb, tmp_
     values = np.array(mi.traverse(shape)["face_patch_index"])
     assert np.array_equal(values, shape.face_patch_index.astype(np.float32))
     assert set(values.tolist()) == {0.0, 1.0}
+
+
+# ---- One float32 copy of the control points ----
+
+def test18_control_points_kept_once_in_float32(variant_llvm_ad_rgb):
+    """A float32 ``mi.TensorXf`` is kept as the parameter without a copy (the same Dr.Jit
+    variable), under a tensor object of the shape's own: a parameter update leaves the
+    caller's tensor alone. ``control_points`` / ``control_points_world`` are float64 arrays
+    made at each access, and the mesh is the tessellation of the float32 surface."""
+    from mi_bezier import models, tessellate
+    cp = models.torus()
+    tensor = mi.TensorXf(cp.astype(np.float32).ravel(), shape=cp.shape)
+    shape = mi.load_dict({"type": "bezier", "control_points": tensor})
+    params = mi.traverse(shape)
+    kept = params["control_points"]
+    assert kept.array.index == tensor.array.index and kept is not tensor
+    assert shape.patch_count == cp.shape[0]
+    world = shape.control_points_world
+    assert world.dtype == np.float64 and world is not shape.control_points_world
+    np.testing.assert_array_equal(world, cp.astype(np.float32))
+    reference = tessellate(cp.astype(np.float32))
+    np.testing.assert_array_equal(shape.tessellation.positions, reference.positions)
+    np.testing.assert_array_equal(shape.tessellation.faces, reference.faces)
+    # An update replaces the shape's variable, not the caller's.
+    params["control_points"] = mi.TensorXf((cp + [0.0, 0.0, 1.0]).astype(np.float32))
+    params.update()
+    np.testing.assert_array_equal(np.array(tensor), cp.astype(np.float32))
+    np.testing.assert_array_equal(shape.control_points_world[..., 2],
+                                  (cp[..., 2] + 1.0).astype(np.float32))
+    moved = np.array(mi.traverse(shape)["vertex_positions"]).reshape(-1, 3)
+    np.testing.assert_allclose(moved - reference.positions, np.tile([0, 0, 1], (len(moved), 1)),
+                               atol=1e-5)
+
+
+def test19_to_world_applied_per_chunk(variant_llvm_ad_rgb, monkeypatch):
+    """With ``to_world``, the shape's chunked float64 world points (in slices of 5 patches)
+    equal those of one whole-array transform bit for bit, and so does the mesh."""
+    from mi_bezier import models, tessellate
+    from mi_bezier.core import patches
+    monkeypatch.setattr(patches.ControlPoints, "CHUNK_PATCHES", 5)
+    cp = models.torus().astype(np.float32)
+    to_world = mi.ScalarTransform4f().translate([0.3, -2.0, 7.0]).rotate([1, 2, 3], 25.0) \
+        .scale([1.5, 0.7, 2.0])
+    shape = mi.load_dict({"type": "bezier", "to_world": to_world,
+                          "control_points": mi.TensorXf(cp.ravel(), shape=cp.shape)})
+    M = np.array(to_world.matrix, dtype=np.float64)
+    whole = patches.transform_points(cp.astype(np.float64), M)
+    np.testing.assert_array_equal(shape.control_points_world, whole)
+    np.testing.assert_allclose(whole, cp.astype(np.float64) @ M[:3, :3].T + M[:3, 3],
+                               rtol=0, atol=1e-12)
+    reference = tessellate(whole, shape.world_max_error)
+    for key in ("positions", "normals", "faces", "texcoords"):
+        np.testing.assert_array_equal(getattr(shape.tessellation, key), getattr(reference, key))

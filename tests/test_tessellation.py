@@ -471,3 +471,24 @@ def test15_bound_holds(teapot):
     assert not bound_holds(mesh, bumped)
     with pytest.raises(ValueError, match="patches"):
         bound_holds(mesh, teapot[:10])
+
+
+def test16_float32_input_and_worker_threads(teapot, lean, monkeypatch):
+    """float32 control points are read in float64 chunks: the mesh equals that of their
+    float64 copy bit for bit (the certified bound is on the float32 surface). The runs'
+    topology threads do not change the mesh either (many tiny runs, one worker vs four)."""
+    from mi_bezier.mesh import tessellation
+    lean(True)
+    cp32 = teapot.astype(np.float32)
+    max_error = 1e-3 * diagonal(teapot)
+    meshes = []
+    monkeypatch.setattr(tessellation, "THREADED_PATCHES", 1)
+    for workers, cp in ((1, cp32.astype(np.float64)), (4, cp32), (1, cp32)):
+        monkeypatch.setattr(tessellation, "TOPOLOGY_WORKERS", workers)
+        meshes.append(tessellate(cp, max_error))
+    for mesh in meshes[1:]:
+        for key in ("positions", "normals", "texcoords", "faces", "face_patch_index",
+                    "vertex_patch_index"):
+            np.testing.assert_array_equal(getattr(mesh, key), getattr(meshes[0], key))
+    error, _ = max_triangle_error(meshes[0], cp32.astype(np.float64))
+    assert error <= max_error + F32_SLACK * diagonal(teapot)

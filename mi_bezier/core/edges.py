@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import patches
 from .subdivision import UV_SCALE
 
 #: Names of the four edges, by edge number.
@@ -28,7 +29,9 @@ class PatchEdges:
     so memory stays a few bytes per edge (a million patches: about 80 MB).
 
     Args:
-        control_points: ``(N, 4, 4, 3)`` float64.
+        control_points: ``(N, 4, 4, 3)`` float32 or float64, or a
+            :class:`~mi_bezier.core.patches.ControlPoints` (read in float64 world-space
+            slices; curves are compared on those values).
 
     Attributes:
         reversed: ``(4N,)`` bool, whether each patch edge runs against its canonical curve.
@@ -39,10 +42,8 @@ class PatchEdges:
     """
 
     def __init__(self, control_points):
-        cp = np.asarray(control_points, dtype=np.float64)
-        self._cp = cp
-        self._points = np.ascontiguousarray(cp).reshape(-1, 3)
-        count = 4 * cp.shape[0]
+        self._source = cp = patches.source(control_points)
+        count = 4 * cp.count
         self.reversed = np.empty(count, bool)
         self.collapsed = np.empty(count, bool)
         digest = np.empty(count, np.uint64)
@@ -53,10 +54,9 @@ class PatchEdges:
     def _slices(self, first_pass=False):
         """``(rows, canonical curves (12, n))`` slice by slice, coordinates major; the first
         pass sets ``reversed`` and ``collapsed``."""
-        cp = self._cp
-        for start in range(0, cp.shape[0], SLICE_PATCHES):
+        for start, _, cp in self._source.chunks(SLICE_PATCHES):
             rows = slice(4 * start, 4 * (start + SLICE_PATCHES))
-            flat = _edge_rows(cp[start:start + SLICE_PATCHES])
+            flat = _edge_rows(cp)
             backwards = flat[_BACKWARDS]
             if first_pass:
                 self.reversed[rows] = _lexicographic_less(backwards, flat)
@@ -100,15 +100,16 @@ class PatchEdges:
 
     def _differ(self, leader):
         """Whether each edge reads another canonical curve than edge ``leader[row]``: the
-        edges in order, slice by slice, against their leaders."""
+        control points of the edges that have another leader, read with theirs, in slices
+        (``-0.0`` equals ``0.0``, as in the digest)."""
         out = np.zeros(leader.size, bool)
-        for rows, canonical in self._slices():
-            k = np.flatnonzero(leader[rows] != np.arange(leader.size)[rows])
-            other = self.canonical_curves(leader[rows][k]).reshape(-1, 12)
-            differ = canonical[0, k] != other[:, 0]
-            for c in range(1, 12):
-                differ |= canonical[c, k] != other[:, c]
-            out[rows][k] = differ
+        followers = np.flatnonzero(leader != np.arange(leader.size))
+        step = 4 * SLICE_PATCHES
+        for start in range(0, followers.size, step):
+            k = followers[start:start + step]
+            unequal = self.canonical_curves(k) != self.canonical_curves(leader[k])
+            words = unequal.reshape(-1, 12).view(np.uint32)     # 12 bools: 3 words per edge
+            out[k] = (words[:, 0] | words[:, 1] | words[:, 2]) != 0
         return out
 
     def _split_runs(self, order, first, differs):
@@ -140,7 +141,7 @@ class PatchEdges:
         reverse = self.reversed[rows]
         point[reverse] = point[reverse, ::-1]
         point += 16 * (rows // 4)[:, None]
-        return self._points[point]
+        return self._source.points(point)
 
     def group_curves(self, groups) -> np.ndarray:
         """``(K, 4, 3)`` canonical control points of the groups ``groups``."""
@@ -183,6 +184,10 @@ class SharedBreakpoints:
             parts.append(_distinct(edges.group[rows] * _T_BASE
                                    + edges.canonical_parameter(rows, t)))
         self.keys = _distinct(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
+        # The breakpoints of group g are keys[group_start[g]:group_start[g + 1]] (sorted
+        # needles: one pass).
+        self._group_start = np.searchsorted(
+            self.keys, np.arange(edges.representative.size + 1, dtype=np.int64) * _T_BASE)
 
     def on(self, rows):
         """Every breakpoint of the groups of edges ``rows``, expressed on those edges.
@@ -194,8 +199,7 @@ class SharedBreakpoints:
         if self.keys.size == 0 or rows.size == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         group = self.edges.group[rows]
-        start = np.searchsorted(self.keys, group * _T_BASE)
-        stop = np.searchsorted(self.keys, (group + 1) * _T_BASE)
+        start, stop = self._group_start[group], self._group_start[group + 1]
         count = stop - start
         owner = np.repeat(np.arange(rows.size), count)
         index = np.arange(owner.size) - np.repeat(np.cumsum(count) - count, count) \
@@ -215,8 +219,9 @@ def _distinct(keys):
     keep[1:] = keys[1:] != keys[:-1]
     return keys[keep]
 
-#: Patches per slice when :class:`PatchEdges` reads control points.
-SLICE_PATCHES = 1 << 15
+#: Patches per slice when :class:`PatchEdges` reads control points (small enough for a
+#: slice's dozen work arrays to stay in cache: 1 << 15 took about 1.2x the time).
+SLICE_PATCHES = 1 << 13
 
 #: Control points ``4 i + j`` along each edge, in the direction of its parameter.
 _EDGE_POINTS = np.array([[0, 4, 8, 12], [12, 13, 14, 15], [3, 7, 11, 15], [0, 1, 2, 3]])

@@ -126,9 +126,7 @@ def normal(P, u, v, S_u=None, S_v=None, scale=1.0):
     """
     if S_u is None or S_v is None:
         _, S_u, S_v = evaluate(P, u, v)
-    N = dr.cross(S_u, S_v)
-    tiny = DEGENERATE_RELATIVE * scale * scale
-    degenerate = dr.squared_norm(N) <= tiny * tiny
+    N, degenerate, tiny = _cross_product(S_u, S_v, scale)
 
     # ---- First-order limit towards the patch centre ----
     S_uu, S_uv, S_vv = evaluate_second(P, u, v)
@@ -142,7 +140,31 @@ def normal(P, u, v, S_u=None, S_v=None, scale=1.0):
     _, S_u2, S_v2 = evaluate(P, u + h * d_u, v + h * d_v)
     N_in = dr.cross(S_u2, S_v2)
 
-    N = dr.select(degenerate, dr.select(still, N_in, N_lim), N)
+    return _unit(dr.select(degenerate, dr.select(still, N_in, N_lim), N))
+
+
+def regular_normal(S_u, S_v, scale=1.0):
+    """The unit normal of :func:`normal` where ``∂S/∂u × ∂S/∂v`` does not vanish, without the
+    limit at poles: a cheap first pass for many points.
+
+    Returns:
+        ``(n, degenerate)``: ``n`` equals :func:`normal` bit for bit on lanes where
+        ``degenerate`` is false (the same operations); lanes where it is true need
+        :func:`normal`.
+    """
+    N, degenerate, _ = _cross_product(S_u, S_v, scale)
+    return _unit(N), degenerate
+
+
+def _cross_product(S_u, S_v, scale):
+    """``N = S_u × S_v``, whether it counts as zero, and the threshold ``tiny``."""
+    N = dr.cross(S_u, S_v)
+    tiny = DEGENERATE_RELATIVE * scale * scale
+    return N, dr.squared_norm(N) <= tiny * tiny, tiny
+
+
+def _unit(N):
+    """``N / |N|``, ``(0, 0, 1)`` where ``N`` is zero."""
     length = dr.norm(N)
     fallback = type(N)(0.0, 0.0, 1.0)
     return dr.select(length > 0.0, N / dr.maximum(length, 1e-30), fallback)

@@ -5,9 +5,17 @@ Control points live in numpy as ``(N, 4, 4, 3)`` arrays, ``P[patch][i][j]`` with
 flat buffer in the same order, ``48 * patch + 3 * (4*i + j) + coordinate`` (the row-major
 flattening of the array, so an ``mi.TensorXf`` of that shape is such a buffer as it is), with
 :func:`gather`.
+
+Large models are read through :class:`ControlPoints` (made by :func:`source`): the array as
+given (float32 or float64, a ``mi.TensorXf`` included, never copied), with an optional affine
+``to_world``, handed out as float64 world-space chunks of bounded size. The tessellation and
+the shape work on it, so a million patches cost their 192 MB of float32 once, not a float64
+copy per consumer.
 """
 
 from __future__ import annotations
+
+import sys
 
 import drjit as dr
 import numpy as np
@@ -44,18 +52,133 @@ def validate(control_points, where: str = "control_points", copy: bool = True) -
         except (TypeError, ValueError) as e:
             raise ValueError(f"{where}: control_points must be an array of numbers "
                              f"({e})") from None
-    if array.ndim == 1 and array.size % FLOATS_PER_PATCH == 0:
-        array = array.reshape(-1, 4, 4, 3)
-    if array.ndim != 4 or array.shape[1:] != (4, 4, 3) or array.shape[0] == 0:
-        raise ValueError(f"{where}: control_points must have shape (N, 4, 4, 3) with N >= 1, "
-                         f"got {array.shape}")
-    step = 1 << 16  # patches per finiteness check: bounded temporary memory
-    for start in range(0, array.shape[0], step):
-        finite = np.isfinite(array[start:start + step]).reshape(-1, FLOATS_PER_PATCH).all(axis=1)
-        if not finite.all():
-            bad = start + int(np.flatnonzero(~finite)[0])
-            raise ValueError(f"{where}: control_points of patch {bad} are not finite")
-    return array
+    return _checked(array, where)
+
+
+class ControlPoints:
+    """Checked ``(N, 4, 4, 3)`` control points, read as float64 world-space chunks.
+
+    The array is kept as given (float32 or float64; a Dr.Jit tensor through its zero-copy
+    numpy view), so a model is stored once; every reader converts the patches it needs to
+    float64 and applies ``to_world`` there, in bounded chunks. The transform is evaluated
+    coordinate by coordinate with numpy's correctly rounded ``*`` and ``+`` in a fixed order,
+    so a point gets the same world coordinates bit for bit whichever chunk or gather reads it
+    (shared edges are matched, and seams evaluated, on those coordinates).
+
+    Make one with :func:`source`.
+
+    Attributes:
+        array: the ``(N, 4, 4, 3)`` float32 or float64 numpy array (object space).
+        to_world: ``(4, 4)`` float64 affine matrix, or ``None`` for the identity.
+        owner: the object whose memory ``array`` views (a tensor), kept alive with it.
+    """
+
+    #: Patches per chunk of :meth:`chunks` (6 MB of float64).
+    CHUNK_PATCHES = 1 << 14
+
+    def __init__(self, array, to_world=None, owner=None):
+        self.array = array
+        self.to_world = None if to_world is None or np.array_equal(to_world, np.eye(4)) \
+            else np.array(to_world, dtype=np.float64)
+        self.owner = owner
+
+    @property
+    def count(self) -> int:
+        """The number of patches ``N``."""
+        return int(self.array.shape[0])
+
+    @property
+    def shape(self) -> tuple:
+        return self.array.shape
+
+    def chunk(self, start: int, stop: int) -> np.ndarray:
+        """``(stop - start, 4, 4, 3)`` float64 world-space control points of patches
+        ``start:stop`` (a new array, except for float64 input without ``to_world``: a view)."""
+        return self._world(self.array[start:stop])
+
+    def chunks(self, step: int | None = None):
+        """``(start, stop, chunk)`` over all patches, ``step`` (default :data:`CHUNK_PATCHES`)
+        at a time."""
+        step = int(step or self.CHUNK_PATCHES)
+        for start in range(0, self.count, step):
+            stop = min(self.count, start + step)
+            yield start, stop, self.chunk(start, stop)
+
+    def points(self, index) -> np.ndarray:
+        """float64 world-space control points ``index`` (numbers ``16 * patch + 4 * i + j``,
+        any shape): an array of shape ``index.shape + (3,)``."""
+        flat = self.array.reshape(-1, 3)
+        return self._world(flat[np.asarray(index, dtype=np.int64)])
+
+    def world(self) -> np.ndarray:
+        """All ``(N, 4, 4, 3)`` float64 world-space control points: a full float64 copy
+        (384 bytes per patch) unless the input already is float64 in world space."""
+        return self.chunk(0, self.count)
+
+    def bounds(self):
+        """``(lo, hi)``: the ``(3,)`` float64 world bounding box of all control points."""
+        lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+        for _, _, cp in self.chunks():
+            flat = cp.reshape(-1, 3)
+            lo, hi = np.minimum(lo, flat.min(0)), np.maximum(hi, flat.max(0))
+        return lo, hi
+
+    def _world(self, points):
+        points = np.asarray(points, dtype=np.float64)
+        if self.to_world is None:
+            return points
+        return transform_points(points, self.to_world)
+
+
+def transform_points(points, matrix) -> np.ndarray:
+    """float64 ``points`` (``(..., 3)``) mapped by the affine ``(4, 4)`` ``matrix``.
+
+    Each coordinate is ``((M[r, 0] x + M[r, 1] y) + M[r, 2] z) + M[r, 3]``, every operation
+    rounded on its own (no fused or blocked products), so the result of a point does not
+    depend on which array it is part of.
+    """
+    M = np.asarray(matrix, dtype=np.float64)
+    x, y, z = points[..., 0], points[..., 1], points[..., 2]
+    out = np.empty(points.shape, np.float64)
+    for r in range(3):
+        row = x * M[r, 0]
+        row += y * M[r, 1]
+        row += z * M[r, 2]
+        row += M[r, 3]
+        out[..., r] = row
+    return out
+
+
+def source(control_points, where: str = "control_points", to_world=None) -> ControlPoints:
+    """Checked control points as a :class:`ControlPoints`, without a copy where possible.
+
+    Args:
+        control_points: a :class:`ControlPoints` (returned as it is, ``to_world`` must then be
+            ``None``), a C-contiguous float32 or float64 numpy array (kept, not copied), a
+            Dr.Jit / ``mi.TensorXf`` tensor (read through its numpy view), or any array-like
+            (converted to float64); a flat array of ``48 N`` numbers is taken as ``N`` patches.
+        where: what to name in error messages.
+        to_world: optional ``(4, 4)`` affine matrix from the array's space to world space.
+
+    Raises:
+        ValueError: as :func:`validate`.
+    """
+    if isinstance(control_points, ControlPoints):
+        if to_world is not None:
+            raise ValueError(f"{where}: to_world given twice")
+        return control_points
+    owner, array = None, control_points
+    if not isinstance(array, np.ndarray) and hasattr(array, "numpy") \
+            and hasattr(array, "shape"):
+        # A Dr.Jit array or tensor: a zero-copy view of its (CPU) memory, kept alive by a
+        # reference to its flat array of its own (an in-place update of the tensor object
+        # then leaves the view intact).
+        owner = getattr(control_points, "array", control_points)
+        array = owner.numpy().reshape(tuple(control_points.shape))
+    if not (isinstance(array, np.ndarray) and array.dtype in (np.float32, np.float64)
+            and array.flags.c_contiguous):
+        return ControlPoints(validate(array, where), to_world)
+    return ControlPoints(_checked(array, where), to_world, owner)
 
 
 def flat_buffer(control_points) -> np.ndarray:
@@ -92,6 +215,29 @@ def gather(Array3, buffer, patch_index, active=True, to_world=None):
     return points
 
 
+def gather_packets(Array3, buffer, index, count=16, active=True):
+    """``count`` consecutive three-vectors per lane, starting at ``count * index``, read from a
+    flat buffer as packets of four contiguous numbers: :func:`gather`'s control points for
+    ``count = 16`` (48 numbers a patch: 12 packets), the same values without ``to_world``.
+
+    Dr.Jit lowers a gather of a four-vector to vector loads, several times cheaper than one
+    gather per number (measured: 5x for the tessellation's vertex kernel). ``3 * count`` must
+    be a multiple of 4; the buffer is a float32 or float64 Dr.Jit array.
+
+    Returns:
+        A list of ``count`` ``Array3``.
+    """
+    Float = type(buffer)
+    module = sys.modules[Float.__module__]
+    Array4 = getattr(module, "Array4f64" if dr.type_v(Float) == dr.VarType.Float64
+                     else "Array4f")
+    packets = 3 * count // 4
+    numbers = []
+    for k in range(packets):
+        numbers.extend(dr.gather(Array4, buffer, index * packets + k, active))
+    return [Array3(*numbers[3 * k:3 * k + 3]) for k in range(count)]
+
+
 def surface(P, u, v, scale):
     """Point, partial derivatives and unit normal of the patches ``P`` at ``(u, v)``.
 
@@ -108,4 +254,22 @@ def surface(P, u, v, scale):
     return S, S_u, S_v, patch_math.normal(P, u, v, S_u, S_v, scale)
 
 
-__all__ = ["FLOATS_PER_PATCH", "flat_buffer", "gather", "surface", "validate"]
+def _checked(array, where):
+    """``array`` (a float numpy array) reshaped to ``(N, 4, 4, 3)`` and checked."""
+    if array.ndim == 1 and array.size % FLOATS_PER_PATCH == 0:
+        array = array.reshape(-1, 4, 4, 3)
+    if array.ndim != 4 or array.shape[1:] != (4, 4, 3) or array.shape[0] == 0:
+        raise ValueError(f"{where}: control_points must have shape (N, 4, 4, 3) with N >= 1, "
+                         f"got {array.shape}")
+    step = 1 << 16  # patches per finiteness check: bounded temporary memory
+    for start in range(0, array.shape[0], step):
+        finite = np.isfinite(array[start:start + step]).reshape(-1, FLOATS_PER_PATCH).all(axis=1)
+        if not finite.all():
+            bad = start + int(np.flatnonzero(~finite)[0])
+            raise ValueError(f"{where}: control_points of patch {bad} are not finite")
+    return array
+
+
+__all__ = ["ControlPoints", "FLOATS_PER_PATCH", "flat_buffer", "gather", "gather_packets",
+           "source", "surface",
+           "transform_points", "validate"]

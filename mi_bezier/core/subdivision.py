@@ -31,9 +31,11 @@ UV_SCALE = 1 << UV_BITS
 MAX_DEPTH = UV_BITS - 2
 #: Refuse to build levels wider than this (a tolerance far too small for the model).
 MAX_LEVEL_NODES = 1 << 24
-#: Widest batch of sub-patches :func:`subdivide_leaves` measures at once (6 MB of float64
+#: Widest batch of sub-patches :func:`subdivide_leaves` measures at once (25 MB of float64
 #: control points): its working memory is about this times the depth, whatever the model.
-BATCH_NODES = 1 << 14
+#: Narrower batches cost more per node (kernel launches, and kernels too narrow to use every
+#: thread: 1 << 14 took about 1.3x the time on 10^4 torus patches).
+BATCH_NODES = 1 << 16
 #: Leaves :func:`subdivide_leaves` aims at per run of patches (:attr:`Leaves.patch_offsets`).
 RUN_LEAVES = 1 << 18
 
@@ -213,8 +215,9 @@ def subdivide_leaves(control_points, accept, with_bounds: bool = False,
     are kept. The kernels are frozen (:func:`drjit.freeze`): traced once, replayed per batch.
 
     Args:
-        control_points: ``(N, 4, 4, 3)`` float64 control points (validated without a copy, see
-            :func:`~mi_bezier.core.patches.validate`).
+        control_points: ``(N, 4, 4, 3)`` float32 or float64 control points, or a
+            :class:`~mi_bezier.core.patches.ControlPoints` (read in float64 chunks of one run
+            of patches each, never copied whole; see :func:`~mi_bezier.core.patches.source`).
         accept: ``accept(error, lo, hi, depth) -> leaf`` on numpy arrays: ``error`` the
             ``(K,)`` :func:`leaf_error` of the sub-patches of one level, ``lo`` and ``hi``
             their ``(K, 3)`` :func:`bounds` (``None`` unless ``with_bounds``); returns a
@@ -232,16 +235,16 @@ def subdivide_leaves(control_points, accept, with_bounds: bool = False,
     """
     backend = array_module()
     Float, Array3, UInt32 = backend.Float64, backend.Array3f64, backend.UInt32
-    cp = patches.validate(control_points, copy=False)
+    cp = patches.source(control_points)
     max_depth = min(int(max_depth), MAX_DEPTH)
     batch_nodes = max(4, int(batch_nodes) // 4 * 4)
-    walk = _LeafWalk(accept, bool(with_bounds), max_depth, batch_nodes, UInt32, cp.shape[0])
+    walk = _LeafWalk(accept, bool(with_bounds), max_depth, batch_nodes, UInt32, cp.count)
 
     patch_offsets, leaf_offsets = [0], [0]
     start, per_run = 0, min(batch_nodes, 256)
-    while start < cp.shape[0]:
-        stop = min(cp.shape[0], start + per_run)
-        P = patches.gather(Array3, backend_array(Float, cp[start:stop]),
+    while start < cp.count:
+        stop = min(cp.count, start + per_run)
+        P = patches.gather(Array3, backend_array(Float, cp.chunk(start, stop)),
                            dr.arange(UInt32, stop - start))
         before = walk.leaf_count
         walk.roots(P, np.arange(start, stop, dtype=np.int32))
@@ -446,12 +449,13 @@ def _child(P, number):
     lane of ``number``, unevaluated."""
     Array3 = type(P[0])
     Q = [dr.gather(Array3, p, number >> 2) for p in P]
-    return _half_split(Q, ((number >> 1) & 1) == 1, (number & 1) == 1)
+    return child_net(Q, ((number >> 1) & 1) == 1, (number & 1) == 1)
 
 
-def _half_split(Q, s, t):
-    """The child ``(s, t)`` of each lane's net ``Q``: de Casteljau along ``u`` (keeping the
-    upper half where ``s``), then along ``v`` (upper half where ``t``)."""
+def child_net(Q, s, t):
+    """The child ``(s, t)`` of each lane's net ``Q`` (16 points per lane; ``s``, ``t``
+    masks): de Casteljau along ``u`` (keeping the upper half where ``s``), then along ``v``
+    (upper half where ``t``)."""
     rows = [None] * 16
     for j in range(4):
         left, right = split_curve(*(Q[4 * i + j] for i in range(4)))
@@ -471,7 +475,9 @@ def measure_leaves(control_points, leaves: Leaves, with_bounds: bool = False):
     unchanged control points give the subdivision's values bit for bit.
 
     Args:
-        control_points: ``(N, 4, 4, 3)`` float64, the patches ``leaves`` refer to.
+        control_points: ``(N, 4, 4, 3)`` float32 or float64 (or a
+            :class:`~mi_bezier.core.patches.ControlPoints`), the patches ``leaves`` refer to;
+            read in float64, one run of patches at a time.
         leaves: the :class:`Leaves` of a subdivision of ``N`` patches.
         with_bounds: also return the bounding boxes.
 
@@ -480,14 +486,14 @@ def measure_leaves(control_points, leaves: Leaves, with_bounds: bool = False):
     """
     backend = array_module()
     Float, Array3, UInt32 = backend.Float64, backend.Array3f64, backend.UInt32
-    cp = patches.validate(control_points, copy=False)
+    cp = patches.source(control_points)
     parts = []
     for k in range(leaves.leaf_offsets.size - 1):
         first, last = int(leaves.patch_offsets[k]), int(leaves.patch_offsets[k + 1])
         sl = slice(int(leaves.leaf_offsets[k]), int(leaves.leaf_offsets[k + 1]))
         if sl.stop == sl.start:
             continue
-        P = patches.gather(Array3, backend_array(Float, cp[first:last]),
+        P = patches.gather(Array3, backend_array(Float, cp.chunk(first, last)),
                            backend_array(UInt32, (leaves.patch_index[sl] - first).astype(
                                np.uint32)))
         depth = leaves.depth[sl]
@@ -508,7 +514,7 @@ def _descend_and_measure(P, U, V, depth, levels, with_bounds):
     """Split each lane's patch down to its leaf ``(U, V, depth)``, then measure it."""
     for level in range(levels):
         bit = UV_SCALE >> (level + 1)
-        Q = _half_split(P, (U & bit) != 0, (V & bit) != 0)
+        Q = child_net(P, (U & bit) != 0, (V & bit) != 0)
         deeper = depth > level
         P = [dr.select(deeper, q, p) for q, p in zip(Q, P)]
     return (leaf_error(P),) + (bounds(P) if with_bounds else ())

@@ -1,27 +1,38 @@
 """Building the exact backend's structure: flat leaves in a 4-wide box tree (numpy).
 
-The patches are split by de Casteljau (:func:`~mi_bezier.core.subdivision.subdivide`) until
-every sub-patch is flat relative to its own size. The sub-patches (leaves) sit in a 4-wide box
-tree: the quadtree of the split under each patch, and a 4-wide BVH over the patches built
-top-down by median splits (:func:`_top_tree`). Everything here is numpy (float64 where bounds
-are computed, float32 where they are stored, always rounded outwards); the kernel that reads
-the result is :mod:`mi_bezier.exact.kernel`.
+The patches are split by de Casteljau until every sub-patch is flat relative to its own size;
+only the leaves are kept (:func:`~mi_bezier.core.subdivision.subdivide_leaves`, depth first
+in bounded batches). The sub-patches (leaves) sit in a 4-wide box tree: the quadtree of the
+split under each patch, rebuilt bottom-up from the leaves' ``(patch, u, v, depth)`` codes with
+every box the union of its children's (:func:`_build_run`; the union of the children's
+control-point boxes lies inside the parent's, so no box is looser than its parent's own), and
+a 4-wide BVH over the patches built top-down by median splits (:func:`_top_tree`). The
+leaves' control points are recomputed by the subdivision's own chain of splits, a batch at a
+time, and measured at once in one frozen kernel (:func:`_leaf_frames`). The work goes run by
+run of patches (:data:`RUN_LEAVES` leaves) into preallocated arrays, so the working memory is
+bounded whatever the model: the build's peak is its result, the subdivision's record of the
+leaves (13 bytes a leaf) and a few hundred bytes per leaf of one run. Bounds are computed in
+float64 and stored in float32, always rounded outwards; the kernel that reads the result is
+:mod:`mi_bezier.exact.kernel`.
 
 Layout of the arrays of a :class:`Tree`:
 
 - ``node_q``: one node per 64-byte line, 16 words ``(ox, oy, oz, sx | sy, sz, qlo_x, qlo_y |
   qlo_z, qhi_x, qhi_y, qhi_z | ref0..3)``: the four children's boxes quantized to 8 bits on the
   node's own grid (:func:`_quantize_nodes`) and their references. A reference with
-  :data:`LEAF_BIT` is a leaf, :data:`EMPTY` an unused slot.
-- ``leaf_cp``: 48 floats per leaf, ``x[16], y[16], z[16]``; ``leaf_header``: ``(u0, v0, size,
-  diagonal)``; ``leaf_obb``: the padded oriented box (:func:`_leaf_obbs`, 12 floats);
-  ``leaf_patch``: the patch.
+  :data:`LEAF_BIT` is a leaf, :data:`EMPTY` an unused slot. The quadtree nodes come first, run
+  by run of patches, each patch's nodes in depth-first (preorder) order; the top tree follows,
+  its root is :attr:`Tree.root`.
+- ``leaf_header``: ``(u0, v0, size, diagonal)``; ``leaf_obb``: the padded oriented box
+  (:func:`_leaf_obbs`, 12 floats); ``leaf_patch``: the patch. Leaves are ordered by patch,
+  and inside a patch along the Z-order curve of their ``(u, v)`` (siblings are adjacent).
 - ``patch_cp``: the patches in the layout of :mod:`mi_bezier.core.patches`; ``patch_scale``:
   their :func:`~mi_bezier.core.patch.normal_scale`.
 """
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, field
 
 import drjit as dr
@@ -29,7 +40,8 @@ import numpy as np
 
 from ..core import patch as patch_math
 from ..core import patches
-from ..core.subdivision import UV_SCALE, Hierarchy, bounds, leaf_error, subdivide
+from ..core.subdivision import (UV_BITS, UV_SCALE, array_module, backend_array, child_net,
+                                bounds, frozen, subdivide_leaves)
 
 #: A leaf is accepted when its control points lie within this fraction of its bounding-box
 #: diagonal of its corners' bilinear patch (about 20° of bending): Newton converges from the
@@ -54,18 +66,38 @@ EMPTY = 0xFFFFFFFF
 DEVICE_ARRAYS = ("node_q", "leaf_header", "leaf_obb", "leaf_patch", "patch_cp",
                  "patch_scale")
 
+#: Leaves whose quadtrees are built at once (runs of whole patches): the working memory of
+#: the build is a few hundred bytes per leaf of a run.
+RUN_LEAVES = 1 << 18
+#: Leaves whose control points are recomputed at once (48 float64 each, 12 MB).
+NET_BATCH = 1 << 15
+
+
+@dataclass
+class TreeLeaves:
+    """The leaves of a :class:`Tree` as sub-patches: patch and integer parameter square.
+
+    Attributes:
+        patch_index: ``(L,)`` the patch of each leaf (the tree's ``leaf_patch``).
+        uv_min: ``(L, 2)`` int64, lower parameter corner in units of ``1 / UV_SCALE``.
+        depth: ``(L,)`` int64, the level; the side is ``UV_SCALE >> depth``.
+    """
+
+    patch_index: np.ndarray
+    uv_min: np.ndarray
+    depth: np.ndarray
+
 
 @dataclass
 class Tree:
     """The exact backend's structure, as numpy arrays (see the module docstring).
 
     Attributes:
-        hierarchy: the subdivision the leaves come from.
         root: index of the root node.
         stack_size: entries of the per-lane traversal stack.
+        leaf_flatness: the leaf criterion the tree was built with.
     """
 
-    hierarchy: Hierarchy = field(repr=False)
     node_q: np.ndarray = field(repr=False)
     leaf_header: np.ndarray = field(repr=False)
     leaf_obb: np.ndarray = field(repr=False)
@@ -89,22 +121,42 @@ class Tree:
         """Bytes of the arrays the kernel reads."""
         return int(sum(getattr(self, k).nbytes for k in DEVICE_ARRAYS))
 
+    @property
+    def leaves(self) -> TreeLeaves:
+        """The leaves' sub-patches, decoded from ``leaf_header`` (exact: the corners and
+        sides are dyadic, stored exactly in float32)."""
+        header = self.leaf_header.reshape(-1, 4).astype(np.float64)
+        uv_min = np.rint(header[:, :2] * UV_SCALE).astype(np.int64)
+        depth = np.rint(-np.log2(header[:, 2])).astype(np.int64)
+        return TreeLeaves(patch_index=self.leaf_patch, uv_min=uv_min, depth=depth)
 
-def leaf_test(leaf_flatness):
-    """Leaf when :func:`~mi_bezier.core.subdivision.leaf_error` is below ``leaf_flatness``
-    times the node's diagonal."""
-    def test(P, depth):
-        lo, hi = bounds(P)
-        diag = dr.norm(hi - lo)
-        error = leaf_error(P) / dr.maximum(diag, 1e-300)
-        return (error <= leaf_flatness) | (diag == 0.0), error
-    return test
+    @property
+    def hierarchy(self) -> TreeLeaves:
+        """The leaves (:attr:`leaves`); the name of the full subdivision hierarchy the tree
+        was once built from, kept for callers that read its ``patch_index``."""
+        return self.leaves
+
+
+def leaf_accept(leaf_flatness):
+    """The exact leaf test for :func:`~mi_bezier.core.subdivision.subdivide_leaves`: a leaf
+    when :func:`~mi_bezier.core.subdivision.leaf_error` is at most ``leaf_flatness`` times the
+    sub-patch's bounding-box diagonal, or the diagonal is zero."""
+    flatness = float(leaf_flatness)
+
+    def accept(error, lo, hi, depth):
+        extent = hi - lo
+        diag = np.sqrt(np.einsum("kc,kc->k", extent, extent))
+        return (error / np.maximum(diag, 1e-300) <= flatness) | (diag == 0.0)
+    return accept
 
 
 def _pad_boxes(lo, hi):
     """float32 boxes that contain the float64 ones, widened by a few ulps."""
-    scale = np.maximum(np.abs(lo), np.abs(hi)).max(axis=-1, keepdims=True)
-    pad = 1e-6 * np.maximum(scale, (hi - lo).max(axis=-1, keepdims=True)) + 1e-30
+    def largest(x):          # over the last axis (x, y, z): faster than a reduction
+        return np.maximum(np.maximum(x[..., 0], x[..., 1]), x[..., 2])[..., None]
+
+    scale = largest(np.maximum(np.abs(lo), np.abs(hi)))
+    pad = 1e-6 * np.maximum(scale, largest(hi - lo)) + 1e-30
     lo32 = np.nextafter((lo - pad).astype(np.float32), np.float32(-np.inf))
     hi32 = np.nextafter((hi + pad).astype(np.float32), np.float32(np.inf))
     return lo32, hi32
@@ -116,70 +168,293 @@ def build_tree(control_points, leaf_flatness: float = DEFAULT_LEAF_FLATNESS,
 
     Args:
         control_points: ``(N, 4, 4, 3)`` float64 world-space control points.
-        leaf_flatness: the leaf criterion, see :data:`DEFAULT_LEAF_FLATNESS`.
-        max_depth: deepest subdivision level.
+        leaf_flatness: the leaf criterion, see :data:`DEFAULT_LEAF_FLATNESS` (positive).
+        max_depth: deepest subdivision level (at most
+            :data:`~mi_bezier.core.subdivision.MAX_DEPTH`, deeper asks are capped there).
 
     Returns:
         The :class:`Tree`.
+
+    Raises:
+        ValueError: bad control points or parameters, or more leaves than the 30-bit node
+            references can address.
     """
-    cp = patches.validate(control_points)
-    h = subdivide(cp, leaf_test(leaf_flatness), max_depth, keep_control_points=True)
-    return Tree(hierarchy=h, leaf_flatness=float(leaf_flatness), **_flatten(cp, h))
-
-
-def _flatten(cp, h):
-    """Flatten the quadtrees and a 4-wide BVH over the patches into numpy arrays."""
-    N = cp.shape[0]
-    K = h.node_count
-    leaves = np.flatnonzero(h.is_leaf)
-    inner = np.flatnonzero(~h.is_leaf)
-    if leaves.size > LEAF_MASK or inner.size + N > LEAF_MASK:
+    cp = patches.validate(control_points, copy=False)
+    leaf_flatness = float(leaf_flatness)
+    if not (leaf_flatness > 0.0 and np.isfinite(leaf_flatness)):
+        raise ValueError(f"leaf_flatness must be a positive number, got {leaf_flatness}")
+    if int(max_depth) != max_depth or int(max_depth) < 0:
+        raise ValueError(f"max_depth must be a non-negative integer, got {max_depth}")
+    leaves = subdivide_leaves(cp, leaf_accept(leaf_flatness), with_bounds=True,
+                              max_depth=int(max_depth))
+    N, L = cp.shape[0], leaves.count
+    inner_count = (L - N) // 3              # a complete quadtree: 3 more leaves per split
+    if 3 * inner_count != L - N:
+        raise ValueError("the subdivision's leaves do not tile the patches")
+    top_count = _top_node_count(N)
+    if L > LEAF_MASK or inner_count + top_count > LEAF_MASK:
         raise ValueError("too many sub-patches for the 30-bit node references")
-    leaf_id = np.full(K, -1, np.int64)
-    leaf_id[leaves] = np.arange(leaves.size)
-    inner_id = np.full(K, -1, np.int64)
-    inner_id[inner] = np.arange(inner.size)
-    ref = np.where(h.is_leaf, leaf_id | LEAF_BIT, inner_id).astype(np.uint64)
-    lo32, hi32 = _pad_boxes(h.bbox_min, h.bbox_max)
 
-    # ---- Quadtree nodes: the four children of every inner hierarchy node ----
-    children = h.first_child[inner][:, None] + np.arange(4)[None, :]          # (I, 4)
-    boxes = [np.stack([lo32[children][..., c] for c in range(3)]
-                      + [hi32[children][..., c] for c in range(3)], axis=1)]  # (I, 6, 4)
-    refs = [ref[children]]
-    depth_below = np.zeros(K, np.int64)        # levels of inner nodes on the way to a leaf
-    for d in range(int(h.depth.max()) - 1, -1, -1):
-        nodes = inner[h.depth[inner] == d]
-        ch = h.first_child[nodes][:, None] + np.arange(4)
-        depth_below[nodes] = 1 + depth_below[ch].max(axis=1)
+    node_q = np.empty(16 * (inner_count + top_count), np.uint32)
+    leaf_header = np.empty(4 * L, np.float32)
+    leaf_obb = np.empty(12 * L, np.float32)
+    leaf_patch = np.empty(L, np.uint32)
+    root_ref = np.empty(N, np.uint64)
+    root_lo, root_hi = np.empty((N, 3), np.float32), np.empty((N, 3), np.float32)
+    out = dict(node_q=node_q.reshape(-1, 16), leaf_header=leaf_header.reshape(-1, 4),
+               leaf_obb=leaf_obb.reshape(-1, 12), leaf_patch=leaf_patch,
+               root_ref=root_ref, root_lo=root_lo, root_hi=root_hi)
+    first_node = 0
+    for first_patch, last_patch, sl in _runs(leaves):
+        first_node = _build_run(cp, leaves, first_patch, last_patch, sl, first_node, out)
+    if first_node != inner_count:
+        raise ValueError("the subdivision's leaves do not tile the patches")
 
     # ---- Top level: a 4-wide tree over the patch roots, split top-down at medians ----
-    roots = np.arange(N)
-    top_box, top_ref, top_levels = _top_tree(ref[roots], lo32[roots], hi32[roots],
-                                             h.bbox_min[roots], h.bbox_max[roots], inner.size)
-    boxes.append(top_box)
-    refs.append(top_ref)
-    root = inner.size                                   # the first node of the top tree
-    node_box = np.concatenate(boxes).astype(np.float32)                       # (M, 6, 4)
-    node_ref = np.concatenate(refs).astype(np.uint32)                         # (M, 4)
-    # Nearest-first pushes at most three entries per level.
-    levels = top_levels + int(depth_below[:N].max()) + 1
+    box_min, box_max = _patch_boxes(cp)
+    top_box, top_ref, top_levels = _top_tree(root_ref, root_lo, root_hi, box_min, box_max,
+                                             inner_count)
+    if top_box.shape[0] != top_count:
+        raise AssertionError("top tree node count mismatch")
+    out["node_q"][inner_count:] = _quantize_nodes(top_box, top_ref.astype(np.uint32)).reshape(
+        -1, 16)
+    # Nearest-first pushes at most three entries per level; below a patch's root there are as
+    # many levels of inner nodes as its deepest leaf's depth.
+    levels = top_levels + int(leaves.patch_depth.max()) + 1
     stack_size = 3 * levels + 4 * MAX_SUB_DEPTH + 4
+    return Tree(node_q=node_q, leaf_header=leaf_header, leaf_obb=leaf_obb,
+                leaf_patch=leaf_patch, patch_cp=patches.flat_buffer(cp),
+                patch_scale=patch_math.normal_scale(cp).astype(np.float32),
+                root=int(inner_count), stack_size=int(stack_size),
+                leaf_flatness=leaf_flatness)
 
-    # ---- Leaves: control points in float32 (x[16], y[16], z[16]) and parameter rectangle ----
-    size = (UV_SCALE >> h.depth[leaves].astype(np.int64)) / UV_SCALE
-    diag = np.linalg.norm(h.bbox_max[leaves] - h.bbox_min[leaves], axis=1)
-    header = np.stack([h.uv_min[leaves, 0] / UV_SCALE, h.uv_min[leaves, 1] / UV_SCALE, size,
-                       diag], axis=1)
-    leaf_obb = _leaf_obbs(h.control_points[leaves].reshape(-1, 16, 3), diag)
-    return dict(
-        node_q=_quantize_nodes(node_box, node_ref),
-        leaf_header=np.ascontiguousarray(header.astype(np.float32).reshape(-1)),
-        leaf_obb=leaf_obb,
-        leaf_patch=h.patch_index[leaves].astype(np.uint32),
-        patch_cp=patches.flat_buffer(cp),
-        patch_scale=patch_math.normal_scale(cp).astype(np.float32),
-        root=int(root), stack_size=int(stack_size))
+
+def _runs(leaves):
+    """``(first_patch, last_patch, leaf slice)`` of runs of whole patches with about
+    :data:`RUN_LEAVES` leaves each (the subdivision's own runs, joined while they stay
+    small)."""
+    offsets, patch_offsets = leaves.leaf_offsets, leaves.patch_offsets
+    k = 0
+    while k < offsets.size - 1:
+        stop = k + 1
+        while stop < offsets.size - 1 and offsets[stop + 1] - offsets[k] <= RUN_LEAVES:
+            stop += 1
+        yield (int(patch_offsets[k]), int(patch_offsets[stop]),
+               slice(int(offsets[k]), int(offsets[stop])))
+        k = stop
+
+
+def _patch_boxes(cp):
+    """float64 bounding boxes ``(N, 3)`` of the patches' control points, measured by the
+    leaf kernel (:func:`_leaf_frames` at depth 0), :data:`NET_BATCH` patches at a time."""
+    N = cp.shape[0]
+    box_min, box_max = np.empty((N, 3)), np.empty((N, 3))
+    for s in range(0, N, NET_BATCH):
+        index = np.arange(s, min(N, s + NET_BATCH))
+        zero = np.zeros(index.size, np.int64)
+        frame = _leaf_frames(cp, index, np.zeros((index.size, 2), np.int64), zero)
+        box_min[index], box_max[index] = frame["lo"], frame["hi"]
+    return box_min, box_max
+
+
+def _spread_bits(x):
+    """The bits of ``x`` (uint64, below ``2**32``) spread to the even bit positions."""
+    x = x.astype(np.uint64)
+    for shift, mask in ((16, 0x0000FFFF0000FFFF), (8, 0x00FF00FF00FF00FF),
+                        (4, 0x0F0F0F0F0F0F0F0F), (2, 0x3333333333333333),
+                        (1, 0x5555555555555555)):
+        x = (x | (x << np.uint64(shift))) & np.uint64(mask)
+    return x
+
+
+def _build_run(cp, leaves, first_patch, last_patch, sl, first_node, out):
+    """Lay out the leaves and quadtrees of the patches ``first_patch:last_patch`` (leaves
+    ``sl`` of ``leaves``) into ``out``; return the next free node id.
+
+    Leaves are numbered by patch and along the Z-order curve of their corners (key
+    :func:`_spread_bits`: ``(patch, morton(u, v))``, the ``u`` bit above the ``v`` bit as in
+    the child number ``c = 2 s + t``), inner nodes by patch in preorder, from ``first_node``.
+    """
+    patch = leaves.patch_index[sl].astype(np.int64) - first_patch
+    depth = leaves.depth[sl].astype(np.int64)
+    D = int(depth.max())
+    patch_bits = max(1, int(last_patch - first_patch - 1).bit_length())
+    if patch_bits + 2 * D > 63:
+        raise ValueError("a run of patches is too large for the leaf keys")
+    shift = UV_BITS - D
+    morton = ((_spread_bits(leaves.uv_min[sl, 0].astype(np.int64) >> shift) << np.uint64(1))
+              | _spread_bits(leaves.uv_min[sl, 1].astype(np.int64) >> shift))
+    key = (patch.astype(np.uint64) << np.uint64(2 * D)) | morton
+    order = np.argsort(key, kind="stable")
+    key, depth = key[order], depth[order]
+    uv_min = leaves.uv_min[sl][order]
+    patch_index = patch[order] + first_patch
+    first_leaf = sl.start
+
+    # ---- Leaves: header, oriented box, and the float32 box their parents take ----
+    L = key.size
+    lo32, hi32 = np.empty((L, 3), np.float32), np.empty((L, 3), np.float32)
+    header = out["leaf_header"][first_leaf:first_leaf + L]
+    obb = out["leaf_obb"][first_leaf:first_leaf + L]
+    out["leaf_patch"][first_leaf:first_leaf + L] = patch_index
+    header[:, 0:2] = uv_min / UV_SCALE
+    header[:, 2] = (UV_SCALE >> depth) / UV_SCALE
+    for s in range(0, L, NET_BATCH):
+        part = slice(s, min(L, s + NET_BATCH))
+        frame = _leaf_frames(cp, patch_index[part], uv_min[part], depth[part])
+        header[part, 3] = frame["diag"]
+        obb[part] = _leaf_obbs(frame)
+        lo32[part], hi32[part] = _pad_boxes(frame["lo"], frame["hi"])
+
+    # ---- Quadtree nodes, bottom-up: each level's nodes grouped by fours under a parent ----
+    ref = (first_leaf + np.arange(L, dtype=np.uint64)) | np.uint64(LEAF_BIT)
+    level_key = np.zeros(0, np.uint64)
+    level_ref = np.zeros(0, np.uint64)
+    level_lo, level_hi = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
+    rows_box, rows_ref, rows_key, rows_depth = [], [], [], []
+    temp_id = 0
+    for d in range(D, 0, -1):
+        here = np.flatnonzero(depth == d)
+        k = np.concatenate([key[here], level_key])
+        r = np.concatenate([ref[here], level_ref])
+        lo = np.concatenate([lo32[here], level_lo])
+        hi = np.concatenate([hi32[here], level_hi])
+        by_key = np.argsort(k, kind="stable")
+        k, r, lo, hi = k[by_key], r[by_key], lo[by_key], hi[by_key]
+        # The four children of a node: consecutive keys with child digits 0, 1, 2, 3 and one
+        # parent code.
+        if k.size % 4:
+            raise ValueError("the subdivision's leaves do not tile the patches")
+        n = k.size // 4
+        digit = ((k >> np.uint64(2 * (D - d))) & np.uint64(3)).reshape(n, 4)
+        parent = (k >> np.uint64(2 * (D - d + 1))).reshape(n, 4)
+        if np.any(digit != np.arange(4, dtype=np.uint64)) or np.any(parent != parent[:, :1]):
+            raise ValueError("the subdivision's leaves do not tile the patches")
+        lo, hi = lo.reshape(n, 4, 3), hi.reshape(n, 4, 3)
+        rows_box.append(np.concatenate([lo.transpose(0, 2, 1), hi.transpose(0, 2, 1)], axis=1))
+        rows_ref.append(r.reshape(n, 4))
+        rows_key.append(k[0::4])
+        rows_depth.append(np.full(n, d - 1, np.int64))
+        level_key = k[0::4]
+        level_ref = temp_id + np.arange(n, dtype=np.uint64)
+        level_lo = _reduce4(np.minimum, lo.transpose(0, 2, 1))
+        level_hi = _reduce4(np.maximum, hi.transpose(0, 2, 1))
+        temp_id += n
+
+    # ---- The patches' roots: a leaf of depth 0, or the inner node of depth 0 ----
+    here = np.flatnonzero(depth == 0)
+    root_key = np.concatenate([key[here], level_key])
+    root_patch = (root_key >> np.uint64(2 * D)).astype(np.int64) + first_patch
+    root_ref = np.concatenate([ref[here], level_ref])
+    out["root_lo"][root_patch] = np.concatenate([lo32[here], level_lo])
+    out["root_hi"][root_patch] = np.concatenate([hi32[here], level_hi])
+    if root_patch.size != last_patch - first_patch:
+        raise ValueError("the subdivision's leaves do not tile the patches")
+    if temp_id == 0:
+        out["root_ref"][root_patch] = root_ref
+        return first_node
+
+    # ---- Preorder numbering of the inner nodes (a parent before its children) ----
+    node_key, node_depth = np.concatenate(rows_key), np.concatenate(rows_depth)
+    preorder = np.lexsort((node_depth, node_key))
+    new_id = np.empty(temp_id, np.uint64)
+    new_id[preorder] = first_node + np.arange(temp_id, dtype=np.uint64)
+
+    def renumber(refs):
+        inner = (refs & np.uint64(LEAF_BIT)) == 0
+        refs[inner] = new_id[refs[inner].astype(np.int64)]
+        return refs
+
+    node_ref = renumber(np.concatenate(rows_ref)[preorder])
+    node_box = np.concatenate(rows_box)[preorder]
+    out["root_ref"][root_patch] = renumber(root_ref)
+    out["node_q"][first_node:first_node + temp_id] = _quantize_nodes(
+        node_box, node_ref.astype(np.uint32)).reshape(-1, 16)
+    return first_node + temp_id
+
+
+def _leaf_frames(cp, patch_index, uv_min, depth):
+    """Boxes of the sub-patches ``(patch_index, uv_min, depth)``, measured in float64 on
+    their control points, each reached by the subdivision's own chain of splits (so they are
+    its sub-patches bit for bit).
+
+    Returns:
+        A dict of numpy float64 arrays: ``lo``, ``hi`` ``(B, 3)`` the axis-aligned box;
+        ``diag`` ``(B,)`` its diagonal; ``axis_u``, ``axis_w`` ``(B, 3)`` the first two axes
+        of the oriented box and ``obb_lo``, ``obb_hi`` ``(B, 3)`` the control points' extent
+        along its three axes (see :func:`_leaf_obbs`); ``scale`` ``(B,)`` the largest
+        coordinate magnitude of the control points.
+    """
+    backend = array_module()
+    Float, Array3, UInt32 = backend.Float64, backend.Array3f64, backend.UInt32
+    first, last = int(patch_index.min()), int(patch_index.max()) + 1
+    measured = _measure_leaves(
+        backend_array(Float, cp[first:last]),
+        backend_array(UInt32, (patch_index - first).astype(np.uint32)),
+        backend_array(UInt32, uv_min[:, 0].astype(np.uint32)),
+        backend_array(UInt32, uv_min[:, 1].astype(np.uint32)),
+        backend_array(UInt32, depth.astype(np.uint32)), int(depth.max()))
+    names = ("lo", "hi", "diag", "axis_u", "axis_w", "obb_lo", "obb_hi", "scale")
+    return {name: (value.numpy().T if isinstance(value, Array3) else value.numpy())
+            for name, value in zip(names, measured)}
+
+
+@frozen
+def _measure_leaves(buffer, patch_index, U, V, depth, levels):
+    """Split each lane's patch (``patch_index`` in the flat ``buffer``) down to its sub-patch
+    ``(U, V, depth)``, as the subdivision does (de Casteljau along ``u``, the upper half where
+    the level's bit of ``U`` is set, then along ``v``), and measure its boxes
+    (:func:`_leaf_frames`). The patches are gathered inside the frozen kernel: passed in
+    gathered, their 48 float64 arrays would be evaluated and stored before the replay."""
+    Array3 = array_module().Array3f64
+    P = patches.gather(Array3, buffer, patch_index)
+    for level in range(levels):
+        bit = UV_SCALE >> (level + 1)
+        split = child_net(P, (U & bit) != 0, (V & bit) != 0)
+        deeper = depth > level
+        P = [dr.select(deeper, q, p) for q, p in zip(split, P)]
+
+    lo, hi = bounds(P)
+    diag = dr.norm(hi - lo)
+    # Oriented box axes: the normal of the corners' mean u and v directions, the u direction
+    # and their cross product; the world axes where those degenerate.
+    e_u = (P[12] - P[0]) + (P[15] - P[3])
+    e_v = (P[3] - P[0]) + (P[15] - P[12])
+    n = dr.cross(e_u, e_v)
+    ln, lu = dr.norm(n), dr.norm(e_u)
+    ok = (ln > 1e-9 * dr.square(dr.maximum(diag, 1e-300))) & (lu > 0.0)
+    a3 = dr.select(ok, n / dr.select(ok, ln, 1.0), Array3(0.0, 0.0, 1.0))
+    a1 = dr.select(ok, e_u / dr.select(ok, lu, 1.0), Array3(1.0, 0.0, 0.0))
+    a2 = dr.cross(a3, a1)
+    proj_lo = proj_hi = None
+    scale = None
+    for p in P:
+        q = Array3(dr.dot(p, a1), dr.dot(p, a2), dr.dot(p, a3))
+        m = dr.max(dr.abs(p))
+        if proj_lo is None:
+            proj_lo, proj_hi, scale = q, q, m
+        else:
+            proj_lo, proj_hi = dr.minimum(proj_lo, q), dr.maximum(proj_hi, q)
+            scale = dr.maximum(scale, m)
+    return lo, hi, diag, a1, a2, proj_lo, proj_hi, scale
+
+
+def _top_node_count(count):
+    """Nodes :func:`_top_tree` makes over ``count`` items (the split depends on counts
+    only)."""
+    nodes, level = 0, Counter({int(count): 1})
+    while level:
+        nodes += sum(level.values())
+        below = Counter()
+        for c, times in level.items():
+            if c <= 4:
+                continue
+            for half in ((c + 1) // 2, c - (c + 1) // 2):
+                for quarter in ((half + 1) // 2, half - (half + 1) // 2):
+                    if quarter > 1:
+                        below[quarter] += times
+        level = below
+    return nodes
 
 
 def _top_tree(item_ref, item_lo, item_hi, box_min, box_max, first_id):
@@ -257,11 +532,18 @@ def _sort_ranges(order, start, count, centre):
         return order
     position, offsets = _positions(start, count)
     points = centre[order[position]]
-    axis = np.argmax(np.maximum.reduceat(points, offsets) - np.minimum.reduceat(points, offsets),
-                     axis=1)
-    member = np.repeat(np.arange(start.size), count)
-    key = points[np.arange(position.size), axis[member]]
-    ranked = np.lexsort((key, member))
+    low = np.minimum.reduceat(points, offsets)
+    extent = np.maximum.reduceat(points, offsets) - low
+    axis = np.argmax(extent, axis=1)
+    ranges = np.arange(start.size)
+    low, extent = low[ranges, axis], extent[ranges, axis]
+    member = np.repeat(ranges, count)
+    # One sort on ``member + key`` (the key scaled into [0, 1/2] per range) instead of a
+    # two-key ``lexsort``: ranges stay apart, and keys closer than the rounding of the sum
+    # (about 1e-16 of the range's extent times its number) keep their order, as ties do.
+    scaled = (points[np.arange(position.size), axis[member]] - low[member]) / np.where(
+        extent > 0.0, 2.0 * extent, 1.0)[member]
+    ranked = np.argsort(member + scaled, kind="stable")
     order = order.copy()
     order[position] = order[position[ranked]]
     return order
@@ -293,8 +575,8 @@ def _quantize_nodes(node_box, node_ref):
     lo, hi = node_box[:, 0:3, :].astype(np.float32), node_box[:, 3:6, :].astype(np.float32)
     valid = (node_ref != EMPTY)[:, None, :] & np.isfinite(lo) & np.isfinite(hi)   # (M,3,4)
     big = np.float32(np.finfo(np.float32).max)
-    org = np.where(valid, lo, big).min(axis=2)                                # (M, 3)
-    top = np.where(valid, hi, -big).max(axis=2)
+    org = _reduce4(np.minimum, np.where(valid, lo, big))                      # (M, 3)
+    top = _reduce4(np.maximum, np.where(valid, hi, -big))
     org = np.where(org <= top, org, 0.0).astype(np.float32)
     top = np.where(org <= top, top, org).astype(np.float32)
     ext = top.astype(np.float64) - org.astype(np.float64)
@@ -304,61 +586,97 @@ def _quantize_nodes(node_box, node_ref):
     scl = np.maximum(scl, np.spacing(np.maximum(np.abs(org), np.abs(top))))
     scl = np.maximum(scl, np.float32(1e-30))
 
-    def decode(q):
-        return (org[:, :, None].astype(np.float64)
-                + q.astype(np.float64) * scl[:, :, None].astype(np.float64)).astype(np.float32)
-
     lo_t = np.where(valid, lo, org[:, :, None])
     hi_t = np.where(valid, hi, org[:, :, None])
     o64, s64 = org[:, :, None].astype(np.float64), scl[:, :, None].astype(np.float64)
-    q_lo = np.clip(np.floor((lo_t - o64) / s64), 0, 255).astype(np.int64)
-    q_hi = np.clip(np.ceil((hi_t - o64) / s64), 0, 255).astype(np.int64)
-    for _ in range(8):
-        bad = np.nextafter(decode(q_lo), np.float32(np.inf)) > lo_t
-        q_lo = np.where(bad & (q_lo > 0), q_lo - 1, q_lo)
-        bad = np.nextafter(decode(q_hi), np.float32(-np.inf)) < hi_t
-        q_hi = np.where(bad & (q_hi < 255), q_hi + 1, q_hi)
-    ok_lo = (q_lo == 0) | ~(np.nextafter(decode(q_lo), np.float32(np.inf)) > lo_t)
-    ok_hi = ~(np.nextafter(decode(q_hi), np.float32(-np.inf)) < hi_t)
-    if not (ok_lo.all() and ok_hi.all() and (decode(np.zeros_like(q_lo)) <= lo_t).all()):
+    q_lo, q_hi = _codes(lo_t, o64, s64, np.floor), _codes(hi_t, o64, s64, np.ceil)
+    if not (_widen_codes(q_lo, lo_t, o64, s64, -1) and _widen_codes(q_hi, hi_t, o64, s64, 1)
+            and (org[:, :, None] <= lo_t).all()):
         raise ValueError("node quantization failed")
-    shift = (8 * np.arange(4, dtype=np.uint64))[None, None, :]
-    pack_lo = (q_lo.astype(np.uint64) << shift).sum(axis=2).astype(np.uint32)  # (M, 3)
-    pack_hi = (q_hi.astype(np.uint64) << shift).sum(axis=2).astype(np.uint32)
-    out = np.zeros((M, 16), np.uint32)
+    out = np.empty((M, 16), np.uint32)
     out[:, 0:3] = org.view(np.uint32)
     out[:, 3:6] = scl.view(np.uint32)
-    out[:, 6:9] = pack_lo
-    out[:, 9:12] = pack_hi
+    for first, q in ((6, q_lo), (9, q_hi)):
+        q = q.astype(np.uint32)
+        out[:, first:first + 3] = q[:, :, 0] | (q[:, :, 1] << 8) | (q[:, :, 2] << 16) | (
+            q[:, :, 3] << 24)
     out[:, 12:16] = node_ref
-    return np.ascontiguousarray(out.reshape(-1))
+    return out.reshape(-1)
 
 
-def _leaf_obbs(pts, diag):
-    """Oriented boxes of the leaves' control points (float64 in, padded float32 out).
+def _reduce4(op, values):
+    """``op`` over the last axis (of length 4) of ``values``: faster than numpy's reduction
+    along a short inner axis."""
+    return op(op(values[..., 0], values[..., 1]), op(values[..., 2], values[..., 3]))
+
+
+def _codes(bound, origin, step_size, rounding):
+    """First guess of the 8-bit codes of ``bound``: ``rounding((bound - origin) /
+    step_size)`` clamped to ``[0, 255]``, as int64."""
+    x = bound - origin
+    x /= step_size
+    rounding(x, out=x)
+    np.clip(x, 0.0, 255.0, out=x)
+    return x.astype(np.int64)
+
+
+def _widen_codes(q, bound, origin, step_size, step):
+    """Step the codes ``q`` (in place) outwards, ``step = -1`` for low bounds and ``+1`` for
+    high ones, until their float32 decode with a spare ulp lies beyond ``bound``; at most 8
+    steps. After a first pass over all codes only those that still miss are looked at.
+
+    Args:
+        q: ``(M, 3, 4)`` int64 codes in ``[0, 255]``; bound: their ``(M, 3, 4)`` float32
+            bounds; origin, step_size: ``(M, 3, 1)`` float64 decode parameters.
+
+    Returns:
+        Whether every code now holds its bound (a low code of 0 decodes to the origin, the
+        lowest bound, and always holds).
+    """
+    towards = np.float32(np.inf if step < 0 else -np.inf)
+    limit = 0 if step < 0 else 255
+
+    def misses(spare, b):
+        return spare > b if step < 0 else spare < b
+
+    todo = np.flatnonzero(misses(np.nextafter((origin + q * step_size).astype(np.float32),
+                                              towards), bound))
+    q, bound = q.reshape(-1), bound.reshape(-1)
+    origin, step_size = origin.reshape(-1), step_size.reshape(-1)
+    for attempt in range(9):
+        if attempt:
+            axis = todo // 4
+            decoded = (origin[axis] + q[todo] * step_size[axis]).astype(np.float32)
+            todo = todo[misses(np.nextafter(decoded, towards), bound[todo])]
+        at_limit = q[todo] == limit
+        if step > 0 and at_limit.any():
+            return False
+        todo = todo[~at_limit]
+        if todo.size == 0:
+            return True
+        if attempt < 8:
+            q[todo] += step
+    return False
+
+
+def _leaf_obbs(frame):
+    """Padded oriented boxes of the leaves' control points, 12 floats each (float32,
+    rounded outwards from the float64 measures of :func:`_leaf_frames`).
 
     Axes: the normal of the corners' mean ``u`` and ``v`` directions, the ``u`` direction, and
     their cross product (the world axes where those degenerate). Each row ``k < 3`` holds the
     unit axis and the low bound along it; row 3 the three high bounds. The bounds are widened
     by more than the leaf's root acceptance (residual tolerance, border margin), so the cull
-    drops no leaf where a root would be accepted; see :func:`_obb_keep`."""
-    e_u = (pts[:, 12] - pts[:, 0]) + (pts[:, 15] - pts[:, 3])
-    e_v = (pts[:, 3] - pts[:, 0]) + (pts[:, 15] - pts[:, 12])
-    n = np.cross(e_u, e_v)
-    ln, lu = np.linalg.norm(n, axis=1), np.linalg.norm(e_u, axis=1)
-    ok = (ln > 1e-9 * np.maximum(diag, 1e-300) ** 2) & (lu > 0.0)
-    a3 = np.where(ok[:, None], n / np.where(ok, ln, 1.0)[:, None], [0.0, 0.0, 1.0])
-    a1 = np.where(ok[:, None], e_u / np.where(ok, lu, 1.0)[:, None], [1.0, 0.0, 0.0])
-    a2 = np.cross(a3, a1)
-    axes = np.stack([a1, a2, a3], axis=1)                            # (L, 3, 3)
-    proj = np.einsum("lmc,lkc->lmk", pts, axes)                      # (L, 16, 3)
-    lo, hi = proj.min(1), proj.max(1)
-    scale = np.abs(pts).max(axis=(1, 2))
-    pad = (1e-3 * diag + 1e-5 * scale)[:, None]
-    lo32 = np.nextafter((lo - pad).astype(np.float32), np.float32(-np.inf))
-    hi32 = np.nextafter((hi + pad).astype(np.float32), np.float32(np.inf))
-    out = np.zeros((pts.shape[0], 3, 4), np.float32)
-    out[:, :2, :3] = axes[:, :2]
+    drops no leaf where a root would be accepted; see the kernel's ``_obb_keep``.
+
+    Returns:
+        ``(B, 12)`` float32.
+    """
+    pad = (1e-3 * frame["diag"] + 1e-5 * frame["scale"])[:, None]
+    lo32 = np.nextafter((frame["obb_lo"] - pad).astype(np.float32), np.float32(-np.inf))
+    hi32 = np.nextafter((frame["obb_hi"] + pad).astype(np.float32), np.float32(np.inf))
+    out = np.empty((lo32.shape[0], 3, 4), np.float32)
+    out[:, 0, :3], out[:, 1, :3] = frame["axis_u"], frame["axis_w"]
     out[:, :2, 3] = lo32[:, :2]
     out[:, 2] = np.stack([hi32[:, 0], hi32[:, 1], lo32[:, 2], hi32[:, 2]], axis=1)
-    return np.ascontiguousarray(out.reshape(-1))
+    return out.reshape(-1, 12)

@@ -23,17 +23,31 @@ patch share them; a T-junction gets its vertex on both sides; and a boundary cur
 patches (equal control points, in either direction) gets the union of both sides' vertices, with
 positions evaluated once from one canonical copy of the curve, so both sides agree bit for bit.
 
-Memory follows the output: the subdivision keeps its leaves only
+Memory follows the output: the control points are read in float64 one run of patches at a
+time (float32 input, such as the shape's parameter, is never copied whole; see
+:class:`~mi_bezier.core.patches.ControlPoints`), the subdivision keeps its leaves only
 (:func:`~mi_bezier.core.subdivision.subdivide_leaves`), a first pass records the breakpoints
 of shared patch edges (:class:`~mi_bezier.core.edges.SharedBreakpoints`), and the triangles
-are then built run by run of patches, :data:`RUN_LEAVES` leaves at a time. Inside a run the
-vertices are numbered in the order of their ``(patch, v, u)``: the vertices strictly inside a
-horizontal leaf edge are then exactly those numbered between its two corners, and likewise in
-``(patch, u, v)`` order for vertical edges, so T-junctions are found without any search.
+are then built run by run of patches, :data:`RUN_LEAVES` leaves at a time.
+
+Time: the runs' topology (numpy, which releases the GIL) is built on
+:data:`TOPOLOGY_WORKERS` threads, a few runs ahead, while the calling thread launches each
+run's vertex kernel (Dr.Jit, on its own threads) and reads back the previous one; the edge
+grouping runs beside the subdivision. Every run is computed the same way whichever thread
+builds it, and runs are joined in order, so the mesh does not depend on the threads.
+
+Inside a run the vertices are numbered in the order of their ``(patch, v, u)``: the vertices
+strictly inside a horizontal leaf edge are then exactly those numbered between its two corners,
+and likewise in ``(patch, u, v)`` order for vertical edges, so T-junctions are found without any
+search. (The order of the leaves inside a run, which the subdivision's batch width decides, only
+orders the faces and fan centres: the mesh is the same set of vertices and triangles.)
 """
 
 from __future__ import annotations
 
+import os
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import drjit as dr
@@ -51,6 +65,16 @@ DEFAULT_RELATIVE_ERROR = 1e-4
 
 #: Leaves triangulated at once (the working memory of a run is a few hundred bytes per leaf).
 RUN_LEAVES = 1 << 18
+#: Most patches in one run (their float64 control points are 384 bytes each, and a few runs
+#: are in flight at once).
+RUN_PATCHES = 1 << 16
+
+#: Threads that build runs' topology (numpy, which releases the GIL in its loops); at most
+#: this many runs are in flight besides the two whose vertices are being evaluated.
+TOPOLOGY_WORKERS = max(1, min(4, os.cpu_count() or 1))
+#: Models with fewer patches are tessellated on the calling thread alone (threads would cost
+#: more than they save).
+THREADED_PATCHES = 2048
 
 
 @dataclass
@@ -99,9 +123,11 @@ class Tessellation:
 
 
 def default_max_error(control_points) -> float:
-    """The default tolerance: :data:`DEFAULT_RELATIVE_ERROR` times the bounding-box diagonal."""
-    pts = np.asarray(control_points, dtype=np.float64).reshape(-1, 3)
-    return DEFAULT_RELATIVE_ERROR * float(np.linalg.norm(pts.max(0) - pts.min(0)))
+    """The default tolerance: :data:`DEFAULT_RELATIVE_ERROR` times the bounding-box diagonal
+    of ``control_points`` (an array or a :class:`~mi_bezier.core.patches.ControlPoints`,
+    read in chunks)."""
+    lo, hi = patches.source(control_points).bounds()
+    return DEFAULT_RELATIVE_ERROR * float(np.linalg.norm(hi - lo))
 
 
 def leaf_test(max_error: float | None, screen=None):
@@ -130,8 +156,12 @@ def tessellate(control_points, max_error: float | None = None, screen=None) -> T
     """Triangulate patches within ``max_error`` of the surface, without cracks.
 
     Args:
-        control_points: ``(N, 4, 4, 3)`` float64 control points (world space: the tolerance is
-            in their units).
+        control_points: ``(N, 4, 4, 3)`` float32 or float64 control points in world space (the
+            tolerance is in their units), or a :class:`~mi_bezier.core.patches.ControlPoints`
+            (object-space points with their ``to_world``). They are read in float64, one run
+            of patches at a time, never copied whole; the certified bound is on the surface
+            of the points as given (for float32 input: the float32 surface, which is also
+            what the shape's exact backend intersects).
         max_error: largest distance between a triangle point and the surface point of the same
             ``(u, v)``; default :func:`default_max_error` (none with ``screen``).
         screen: a :class:`~mi_bezier.mesh.screen.ScreenErrorBound`: bound the deviation in
@@ -140,7 +170,7 @@ def tessellate(control_points, max_error: float | None = None, screen=None) -> T
     Returns:
         The :class:`Tessellation`.
     """
-    cp = patches.validate(control_points, copy=False)
+    cp = patches.source(control_points)
     if max_error is None and screen is None:
         max_error = default_max_error(cp)
     if max_error is not None:
@@ -148,18 +178,37 @@ def tessellate(control_points, max_error: float | None = None, screen=None) -> T
         if not (max_error > 0.0 and np.isfinite(max_error)):
             raise ValueError(f"max_error must be a positive number, got {max_error}")
     accept, with_bounds = leaf_test(max_error, screen)
-    leaves = subdivide_leaves(cp, accept, with_bounds)
-    edges = PatchEdges(cp)
-    breakpoints = SharedBreakpoints(edges, (_boundary_breakpoints(leaves, sl)
-                                            for sl in _runs(leaves)))
-    mesh, pending = _Assembly(), None
-    for sl, first, last in _runs(leaves, with_patches=True):
-        # A run's vertex kernel runs on Dr.Jit's threads while numpy builds the next run.
-        finish = _triangulate(cp, leaves, sl, first, last, edges, breakpoints)
-        if pending is not None:
-            mesh.add(pending())
-        pending = finish
-    mesh.add(pending())
+    mesh = _Assembly()
+    threaded = TOPOLOGY_WORKERS > 1 and cp.count >= THREADED_PATCHES
+    with ThreadPoolExecutor(TOPOLOGY_WORKERS, thread_name_prefix="mi_bezier-mesh") \
+            if threaded else _InlineExecutor() as pool:
+        # The edge grouping (numpy) runs while the subdivision (mostly Dr.Jit) does.
+        grouping = pool.submit(PatchEdges, cp)
+        leaves = subdivide_leaves(cp, accept, with_bounds)
+        edges = grouping.result()
+        breakpoints = SharedBreakpoints(edges, pool.map(
+            lambda sl: _boundary_breakpoints(leaves, sl), _runs(leaves)))
+        # Runs are triangulated on the pool, a few ahead. Their vertex kernels are launched
+        # and read back here, in run order (Dr.Jit waits for a kernel on the thread that
+        # launched it, and the frozen kernels belong to this thread): a run's results are
+        # read while the next run's kernel runs, then finished on the pool.
+        runs, ahead, collected = _runs(leaves, with_patches=True), deque(), deque()
+
+        def submit():
+            run = next(runs, None)
+            if run is not None:
+                ahead.append(pool.submit(_triangulate, cp, leaves, *run, edges, breakpoints))
+        for _ in range(TOPOLOGY_WORKERS):
+            submit()
+        pending = None
+        while ahead or pending is not None:
+            launched = _launch(ahead.popleft().result()) if ahead else None
+            submit()
+            if pending is not None:
+                collected.append(pool.submit(pending()))
+            pending = launched
+            while len(collected) > 1 or (collected and pending is None):
+                mesh.add(collected.popleft().result())
     return Tessellation(
         **mesh.arrays(),
         max_error=max_error if max_error is not None else leaves.error,
@@ -177,15 +226,16 @@ def bound_holds(tessellation: Tessellation, control_points) -> bool:
 
     Args:
         tessellation: a :class:`Tessellation` of ``N`` patches.
-        control_points: ``(N, 4, 4, 3)`` float64, world space.
+        control_points: ``(N, 4, 4, 3)`` float32 or float64, world space (or a
+            :class:`~mi_bezier.core.patches.ControlPoints`).
 
     Raises:
         ValueError: for another number of patches.
     """
-    cp = patches.validate(control_points, copy=False)
-    if cp.shape[0] != tessellation.patch_depth.shape[0]:
+    cp = patches.source(control_points)
+    if cp.count != tessellation.patch_depth.shape[0]:
         raise ValueError(f"the tessellation has {tessellation.patch_depth.shape[0]} patches, "
-                         f"the control points {cp.shape[0]}")
+                         f"the control points {cp.count}")
     accept, with_bounds = leaf_test(tessellation.world_tolerance, tessellation.screen)
     leaves = tessellation.leaves
     measured = measure_leaves(cp, leaves, with_bounds)
@@ -197,12 +247,14 @@ def bound_holds(tessellation: Tessellation, control_points) -> bool:
 
 def _runs(leaves, with_patches=False):
     """Slices of about :data:`RUN_LEAVES` leaves covering whole patches (the subdivision's own
-    runs, joined while they stay small)."""
+    runs, joined while they stay within :data:`RUN_LEAVES` leaves and :data:`RUN_PATCHES`
+    patches)."""
     offsets, patch_offsets = leaves.leaf_offsets, leaves.patch_offsets
     k = 0
     while k < offsets.size - 1:
         stop = k + 1
-        while stop < offsets.size - 1 and offsets[stop + 1] - offsets[k] <= RUN_LEAVES:
+        while stop < offsets.size - 1 and offsets[stop + 1] - offsets[k] <= RUN_LEAVES \
+                and patch_offsets[stop + 1] - patch_offsets[k] <= RUN_PATCHES:
             stop += 1
         sl = slice(int(offsets[k]), int(offsets[stop]))
         yield (sl, int(patch_offsets[k]), int(patch_offsets[stop])) if with_patches else sl
@@ -224,6 +276,30 @@ def _boundary_breakpoints(leaves, sl):
     return np.concatenate(rows), np.concatenate(ts)
 
 
+class _InlineExecutor:
+    """The part of :class:`~concurrent.futures.ThreadPoolExecutor` that :func:`tessellate`
+    uses, running every task at once on the calling thread."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    @staticmethod
+    def submit(function, *args):
+        future = Future()
+        try:
+            future.set_result(function(*args))
+        except Exception as e:  # raised again by result(), as from a pool
+            future.set_exception(e)
+        return future
+
+    @staticmethod
+    def map(function, iterable):
+        return map(function, iterable)
+
+
 class _Assembly:
     """The mesh arrays of successive runs, joined at the end."""
 
@@ -233,7 +309,7 @@ class _Assembly:
         self.vertex_count = 0
 
     def add(self, run):
-        run["faces"] = (run["faces"] + self.vertex_count).astype(np.uint32)
+        run["faces"] += np.uint32(self.vertex_count)    # the run's own uint32 array
         self.vertex_count += run["positions"].shape[0]
         for key, value in run.items():
             self.parts[key].append(value)
@@ -248,8 +324,9 @@ class _Assembly:
 # ---- One run: vertices, T-junctions, triangles ----
 
 def _triangulate(cp, leaves, sl, first, last, edges, breakpoints):
-    """The mesh of patches ``first:last`` (leaves ``sl``), faces indexing the run's vertices:
-    a function returning its arrays, to call once the run's vertex kernel may be done."""
+    """The topology of patches ``first:last`` (leaves ``sl``), numpy only (any thread): faces
+    indexing the run's vertices, the vertices' ``(patch, U, V)`` and the inputs of their
+    kernel, for :func:`_launch`."""
     p = leaves.patch_index[sl].astype(np.int64) - first
     U0, V0 = leaves.uv_min[sl, 0].astype(np.int64), leaves.uv_min[sl, 1].astype(np.int64)
     size = UV_SCALE >> leaves.depth[sl].astype(np.int64)
@@ -266,66 +343,90 @@ def _triangulate(cp, leaves, sl, first, last, edges, breakpoints):
     V = vp.size
 
     # ---- Extra vertices on each leaf edge (T-junctions) ----
+    r00, r10, r11, r01 = (v_rank[c] for c in (c00, c10, c11, c01))
     bottom, top = c10 - c00 - 1, c11 - c01 - 1
-    right, left = v_rank[c11] - v_rank[c10] - 1, v_rank[c01] - v_rank[c00] - 1
+    right, left = r11 - r10 - 1, r01 - r00 - 1
     quad = (bottom | top | right | left) == 0
+    plain, fan = np.flatnonzero(quad), np.flatnonzero(~quad)
+    Q, F = plain.size, fan.size
+    # Fans: eight pieces each: corner, bottom, corner, right, corner, top, corner, left.
+    count = np.ones((F, 8), np.int32)
+    for k, extra in ((1, bottom), (3, right), (5, top), (7, left)):
+        count[:, k] = extra[fan]
+    per_fan = 4 + count[:, 1] + count[:, 3] + count[:, 5] + count[:, 7]
+    # Faces indexing the run's vertices (uint32: a run has far fewer than 2**31), the
+    # plain leaves' first halves, then their second halves, then the fans.
+    faces = np.empty((2 * Q + int(per_fan.sum()), 3), np.uint32)
+    face_patch = np.empty(faces.shape[0], np.int32)
 
     # ---- Plain leaves: two triangles ----
-    plain = np.flatnonzero(quad)
-    halves = np.empty((2, plain.size, 3), np.int64)
-    halves[:, :, 0] = c00[plain]
-    halves[0, :, 1], halves[0, :, 2] = c10[plain], c11[plain]
-    halves[1, :, 1], halves[1, :, 2] = c11[plain], c01[plain]
-    tris = [halves.reshape(-1, 3)]
-    tri_patch = [np.tile(p[plain], 2)]
+    corner = c00[plain]
+    faces[:Q, 0], faces[Q:2 * Q, 0] = corner, corner
+    corner = c11[plain]
+    faces[:Q, 2], faces[Q:2 * Q, 1] = corner, corner
+    faces[:Q, 1], faces[Q:2 * Q, 2] = c10[plain], c01[plain]
+    face_patch[:Q] = p[plain] + first
+    face_patch[Q:2 * Q] = face_patch[:Q]
 
     # ---- Leaves with T-junctions: a fan around the centre, boundary counter-clockwise ----
-    fan = np.flatnonzero(~quad)
-    if fan.size:
-        F = fan.size
-        ones = np.ones(F, np.int64)
+    if F:
         f00, f10, f11, f01 = c00[fan], c10[fan], c11[fan], c01[fan]
-        r10, r01 = v_rank[f10], v_rank[f01]
-        # Eight pieces per fan: corner, bottom, corner, right, corner, top, corner, left.
-        count = np.stack([ones, bottom[fan], ones, right[fan], ones, top[fan], ones,
-                          left[fan]], 1).reshape(-1)
-        start = np.stack([f00, f00 + 1, f10, r10 + 1, f11, f11 - 1, f01, r01 - 1],
-                         1).reshape(-1)
-        step = np.tile(np.array([0, 1, 0, 1, 0, -1, 0, -1]), F)
-        by_rank = np.tile(np.array([0, 0, 0, 1, 0, 0, 0, 1], bool), F)
-        piece = np.repeat(np.arange(count.size), count)
-        offset = np.arange(piece.size) - np.repeat(np.cumsum(count) - count, count)
-        value = start[piece] + step[piece] * offset
-        boundary = np.where(by_rank[piece], v_order[value], value)
-        per_fan = count.reshape(F, 8).sum(1)
-        owner = np.repeat(np.arange(F), per_fan)
-        begin = np.repeat(np.cumsum(per_fan) - per_fan, per_fan)
-        position = np.arange(boundary.size)
-        following = np.where(position + 1 == begin + per_fan[owner], begin, position + 1)
-        tris.append(np.stack([V + owner, boundary, boundary[following]], 1))
-        tri_patch.append(p[fan][owner])
-    faces = np.concatenate(tris)
-    face_patch = np.concatenate(tri_patch)
-    del tris, tri_patch
+        start = np.empty((F, 8), np.int32)
+        for k, first_value in enumerate((f00, f00 + 1, f10, r10[fan] + 1, f11, f11 - 1, f01,
+                                         r01[fan] - 1)):
+            start[:, k] = first_value
+        count, start = count.reshape(-1), start.reshape(-1)
+        piece = np.repeat(np.arange(count.size, dtype=np.int32), count)
+        offset = np.arange(piece.size, dtype=np.int32) - np.repeat(np.cumsum(count) - count,
+                                                                   count)
+        # Piece kinds 1 and 3 step forwards, 5 and 7 backwards; 3 and 7 (the right and left
+        # sides) count in (patch, u, v) order, so they pass through v_order.
+        kind = piece & 7
+        value = start[piece] + (kind & 1) * (1 - ((kind >> 1) & 2)) * offset
+        boundary = np.where((kind & 3) == 3, v_order[value], value)
+        owner = np.repeat(np.arange(F, dtype=np.int32), per_fan)
+        closing = np.cumsum(per_fan) - 1                # each fan's last boundary position
+        following = np.arange(1, boundary.size + 1, dtype=np.int32)
+        following[closing] = closing - (per_fan - 1)    # ... is followed by its first
+        out = faces[2 * Q:]
+        out[:, 0] = V + owner
+        out[:, 1] = boundary
+        out[:, 2] = boundary[following]
+        face_patch[2 * Q:] = (p[fan] + first)[owner]
 
     # ---- Vertex attributes: grid vertices, then the fan centres ----
     half = size[fan] >> 1
     vp = np.concatenate([vp, p[fan]])
     U = np.concatenate([vU, U0[fan] + half])
     Vv = np.concatenate([vV, V0[fan] + half])
-    evaluated = _vertex_attributes(cp, first, last, vp, U, Vv, edges)
+    # U / UV_SCALE is exact in float32 (U has at most 21 bits).
+    texcoords = np.empty((vp.size, 2), np.float32)
+    texcoords[:, 0], texcoords[:, 1] = U, Vv
+    texcoords *= np.float32(1.0 / UV_SCALE)
+    return dict(faces=faces, face_patch_index=face_patch, texcoords=texcoords,
+                vertex_patch_index=(vp + first).astype(np.int32),
+                kernel=_vertex_inputs(cp, first, last, vp, U, Vv, edges))
 
-    def finish():
-        """The run's arrays, once its vertex kernel is done (it runs meanwhile)."""
-        positions, normals = (np.ascontiguousarray(a.numpy().T) for a in evaluated)
-        # ---- Drop triangles collapsed to a segment (at poles) ----
-        keep = ~_collapsed(positions, faces)
-        return dict(positions=positions, normals=normals,
-                    texcoords=(np.stack([U, Vv], 1) / UV_SCALE).astype(np.float32),
-                    faces=faces[keep],
-                    face_patch_index=(face_patch[keep] + first).astype(np.int32),
-                    vertex_patch_index=(vp + first).astype(np.int32))
-    return finish
+
+def _launch(topology):
+    """Launch the vertex kernel of a run's ``topology`` (:func:`_triangulate`) on this thread
+    (the one that owns the frozen kernels). Returns ``read``: ``read()``, on this thread
+    once the kernel may be done, returns ``finish``, and ``finish()`` (any thread) the run's
+    arrays."""
+    evaluated = _vertex_attributes(*topology.pop("kernel"))
+
+    def read():
+        positions, normals = evaluated()
+
+        def finish():
+            # ---- Drop triangles collapsed to a segment (at poles) ----
+            collapsed = _collapsed(positions, topology["faces"])
+            if collapsed.any():
+                for key in ("faces", "face_patch_index"):
+                    topology[key] = topology[key][~collapsed]
+            return dict(topology, positions=positions, normals=normals)
+        return finish
+    return read
 
 
 class _DenseNumbering:
@@ -381,7 +482,9 @@ class _DenseNumbering:
         vp = np.repeat(np.arange(self.base.size), per_patch)
         local = at - self.base[vp]
         side = self.side[vp]
-        vv = local // side
+        # local // side, exactly (the quotient of integers below 2**31 is at least 1 / side
+        # away from the next integer, far above float64 rounding), without integer division.
+        vv = (local / side).astype(np.int64)
         vu = local - vv * side
         # ---- The transposed grids: (patch, u, v) order ----
         transposed = self.base[vp] + vu * side + vv
@@ -461,17 +564,11 @@ def _sort_with_payload(keys, bits, payload, keep_keys=False):
     return (keys[order], payload[order]) if keep_keys else payload[order]
 
 
-def _vertex_attributes(cp, first, last, p, U, V, edges):
-    """float32 positions and normals of vertices ``(p, U, V)`` of patches ``first:last``, as
-    Dr.Jit arrays whose kernel may still be running.
-
-    Patch corners take their control point, points on patch edges their canonical boundary
-    curve (so patches sharing an edge agree exactly: the same curve, parameter and kernel),
-    and interior points the surface; all in float64, rounded once (:func:`_evaluate`).
-    """
-    backend = array_module()
-    Float, UInt32 = backend.Float64, backend.UInt32
-    run = cp[first:last]
+def _vertex_inputs(cp, first, last, p, U, V, edges):
+    """The numpy inputs of :func:`_vertex_attributes` for vertices ``(p, U, V)`` of patches
+    ``first:last``: the run's float64 control points and normal scales, the vertices, and the
+    canonical curves of the patch edges they lie on with their parameters along them."""
+    run = cp.chunk(first, last)
 
     # ---- Canonical curves of the patch edges with vertices inside them ----
     on_u = (U == 0) | (U == UV_SCALE)
@@ -489,13 +586,41 @@ def _vertex_attributes(cp, first, last, p, U, V, edges):
     T[edge] = edges.canonical_parameter(4 * first + row, np.where(e % 2 == 0, Ue, Ve))
     if curves.size == 0:
         curves = np.zeros((1, 4, 3))                    # nothing reads it; no empty buffer
+    return (run, p.astype(np.uint32), U.astype(np.uint32), V.astype(np.uint32),
+            patch_math.normal_scale(run), curves, curve, T)
 
-    positions, normals = _evaluate(
-        backend_array(Float, run), backend_array(UInt32, p.astype(np.uint32)),
-        backend_array(UInt32, U.astype(np.uint32)), backend_array(UInt32, V.astype(np.uint32)),
-        backend_array(Float, patch_math.normal_scale(run)), backend_array(Float, curves),
-        backend_array(UInt32, curve), backend_array(UInt32, T))
-    return positions, normals
+
+def _vertex_attributes(run, p, U, V, scale, curves, curve, T):
+    """float32 positions and normals of a run's vertices from :func:`_vertex_inputs`: a
+    function returning them as ``(V, 3)`` numpy arrays, to call once the kernel, launched
+    now, may be done.
+
+    Patch corners take their control point, points on patch edges their canonical boundary
+    curve (so patches sharing an edge agree exactly: the same curve, parameter and kernel),
+    and interior points the surface; all in float64, rounded once (:func:`_evaluate`).
+    Normals come from :func:`~mi_bezier.core.patch.regular_normal`; the few vertices where
+    ``∂S/∂u × ∂S/∂v`` vanishes (poles) get :func:`~mi_bezier.core.patch.normal` in a second,
+    narrow kernel, so the limit-normal arithmetic runs on those lanes only.
+    """
+    backend = array_module()
+    Float, UInt32 = backend.Float64, backend.UInt32
+    inputs = (backend_array(Float, run), backend_array(UInt32, p), backend_array(UInt32, U),
+              backend_array(UInt32, V), backend_array(Float, scale))
+    positions, normals, degenerate = _evaluate(*inputs, backend_array(Float, curves),
+                                               backend_array(UInt32, curve),
+                                               backend_array(UInt32, T))
+
+    def evaluated():
+        """``(V, 3)`` float32 positions and normals."""
+        out = [_rows(a) for a in (positions, normals)]
+        poles = dr.compress(degenerate)
+        if dr.width(poles):
+            buffer, patch, U, V, scale = inputs
+            n = _pole_normals(buffer, dr.gather(UInt32, patch, poles),
+                              dr.gather(UInt32, U, poles), dr.gather(UInt32, V, poles), scale)
+            out[1][poles.numpy()] = n.numpy().T
+        return out
+    return evaluated
 
 
 @frozen
@@ -510,21 +635,42 @@ def _evaluate(buffer, patch, U, V, scale, curves, curve, T):
             curve and integer parameter along it.
 
     Returns:
-        float32 positions and unit normals.
+        float32 positions and unit normals, and where the normal needs the limit at a pole
+        (:func:`_pole_normals`).
     """
     backend = array_module()
     Float, Array3 = type(buffer), backend.Array3f64
-    P = patches.gather(Array3, buffer, patch)
+    P = patches.gather_packets(Array3, buffer, patch)
     u, v = Float(U) * (1.0 / UV_SCALE), Float(V) * (1.0 / UV_SCALE)
-    S, _, _, n = patches.surface(P, u, v, dr.gather(Float, scale, patch))
+    S, S_u, S_v = patch_math.evaluate(P, u, v)
+    n, degenerate = patch_math.regular_normal(S_u, S_v, dr.gather(Float, scale, patch))
     on_u, on_v = (U == 0) | (U == UV_SCALE), (V == 0) | (V == UV_SCALE)
     edge = on_u ^ on_v
-    c = [dr.gather(Array3, curves, 4 * curve + k, edge) for k in range(4)]
+    c = patches.gather_packets(Array3, curves, curve, 4, edge)
     _, B1, B2, B3 = patch_math.bernstein(Float(T) * (1.0 / UV_SCALE))
     on_curve = c[0] + (B1 * (c[1] - c[0]) + B2 * (c[2] - c[0]) + B3 * (c[3] - c[0]))
     corner = dr.select(U == 0, dr.select(V == 0, P[0], P[3]), dr.select(V == 0, P[12], P[15]))
     position = dr.select(on_u & on_v, corner, dr.select(edge, on_curve, S))
-    return backend.Array3f(position), backend.Array3f(n)
+    return backend.Array3f(position), backend.Array3f(n), degenerate
+
+
+def _pole_normals(buffer, patch, U, V, scale):
+    """float32 :func:`~mi_bezier.core.patch.normal` (limit normals) of vertices ``(patch, U,
+    V)`` (the few lanes :func:`_evaluate` marks)."""
+    backend = array_module()
+    Float = type(buffer)
+    P = patches.gather_packets(backend.Array3f64, buffer, patch)
+    u, v = Float(U) * (1.0 / UV_SCALE), Float(V) * (1.0 / UV_SCALE)
+    _, _, _, n = patches.surface(P, u, v, dr.gather(Float, scale, patch))
+    return backend.Array3f(n)
+
+
+def _rows(vectors):
+    """A Dr.Jit three-vector as a ``(V, 3)`` numpy array (one strided copy per component)."""
+    out = np.empty((dr.width(vectors), 3), np.float32)
+    for k in range(3):
+        out[:, k] = vectors[k].numpy()
+    return out
 
 
 def _collapsed(positions, faces):

@@ -65,7 +65,8 @@ class BezierShapeBase:
      * - control_points
        - |tensor|
        - From Python: an ``mi.TensorXf`` (or array) of shape ``(N, 4, 4, 3)``, ``P[i][j]`` with
-         ``u`` over ``i``.
+         ``u`` over ``i``. A float32 ``mi.TensorXf`` is kept as it is (its data shared, not
+         copied); other inputs, and the patches of files, are rounded to float32 once.
      * - max_error
        - |float|
        - Largest distance, in world units (after ``to_world``), between the triangles and the
@@ -82,6 +83,12 @@ class BezierShapeBase:
      * - flip_normals
        - |bool|
        - Negate the normals ``normalize(∂S/∂u × ∂S/∂v)``. (Default: false)
+
+    The shape keeps its control points once, as that float32 tensor (192 bytes a patch), and
+    both backends work on this float32 surface: the tessellation reads it in float64 chunks
+    (``to_world`` applied per chunk) and certifies its bound on it; the attributes
+    ``control_points`` and ``control_points_world`` are float64 arrays made at each access
+    (384 bytes a patch; :meth:`patch_source` reads them in chunks instead).
 
     ``mi.traverse`` exposes ``control_points`` (object space, ``(N, 4, 4, 3)``) as a
     differentiable parameter: updating it moves the vertices to the new surface at their
@@ -108,34 +115,34 @@ class BezierShapeBase:
         self._where = f"bezier shape '{props.id()}'" if props.id() else "bezier shape"
         self._check_properties(props)
         self.patch_groups = {}
-        control_points = self._read_patches(props)
         to_world = props.get("to_world", None)
         matrix = np.array(to_world.matrix, dtype=np.float64) if to_world is not None \
             else np.eye(4)
         if not np.allclose(matrix[3], [0, 0, 0, 1]):
             raise ValueError(f"{self._where}: to_world must be affine (no projection)")
-        world = _transform(control_points, matrix)
         max_error = props.get("max_error", None)
-        if max_error is None:
-            max_error = default_max_error(world)
-        elif not max_error > 0.0:
+        if max_error is not None and not max_error > 0.0:
             raise ValueError(f"{self._where}: max_error must be positive, got {max_error}")
-        mesh = build_apart(lambda: tessellate(world, max_error))
+        # The differentiable scene parameter, and the shape's only copy of the control
+        # points: object space, float32, (N, 4, 4, 3).
+        self._control_points_param = self._read_patches(props)
+        self._to_world = matrix
+        self._patch_shape = tuple(self._control_points_param.shape)
+        self._view_parameter()
+        source = self.patch_source()
+        if max_error is None:
+            max_error = default_max_error(source)
+        mesh = build_apart(lambda: tessellate(source, max_error))
+        del source
 
         mi.Mesh.__init__(self, props.id() or "bezier", mesh.positions.shape[0], mesh.faces.shape[0],
                          props, True, True)
-        # The differentiable scene parameter: object-space control points, (N, 4, 4, 3).
-        self._control_points_param = _tensor(control_points)
         fill_mesh_buffers(self, mesh)
         # The patch of each triangle as a mesh attribute (for the ``mesh_attribute`` texture).
         # It also keeps Mitsuba's scene loader from merging this shape with other meshes of
         # the same material into a plain mesh (it merges only meshes without attributes).
         self.add_attribute(PATCH_ATTRIBUTE, 1, mesh.face_patch_index.astype(np.float32))
 
-        #: ``(N, 4, 4, 3)`` float64 control points in object space, as given.
-        self.control_points = control_points
-        #: ``(N, 4, 4, 3)`` float64 control points in world space.
-        self.control_points_world = world
         #: The :class:`~mi_bezier.mesh.tessellation.Tessellation` behind the triangles.
         self.tessellation = mesh
         #: ``(F,)`` int32: the patch of each triangle.
@@ -144,7 +151,6 @@ class BezierShapeBase:
         #: Incremented whenever the control points change (exact structures built from them
         #: are then stale).
         self.generation = 0
-        self._to_world = matrix
         self._set_normal_scale()
         self._weld = None  # computed at the first control-point update
         #: The world tolerance the shape was loaded with (``max_error`` or its default).
@@ -176,7 +182,11 @@ class BezierShapeBase:
             raise ValueError(f"{self._where}: give exactly one of 'filename', 'bpt' or "
                              f"'control_points' (got {', '.join(given) or 'none'})")
 
-    def _read_patches(self, props) -> np.ndarray:
+    def _read_patches(self, props):
+        """The patches as a checked float32 ``mi.TensorXf`` of shape ``(N, 4, 4, 3)``: a
+        ``control_points`` tensor of the variant's own type is kept (its data is shared, not
+        copied, under a tensor object of the shape's own, so parameter updates leave the
+        caller's object alone); other sources are rounded to float32 once."""
         if "filename" in props:
             name = props["filename"]
             resolved = str(mi.file_resolver().resolve(name))
@@ -187,14 +197,56 @@ class BezierShapeBase:
             #: ``{name: (first patch, count)}`` of the file's named groups (OBJ ``g``/``o``,
             #: USD prim paths), where it names them.
             self.patch_groups = model.groups
-            # The reader's own array: checked, not copied (10^6 patches are 384 MB).
-            return patches.validate(model.control_points, f"{self._where}: {resolved}",
-                                    copy=False)
+            # The reader's float64 array is checked, rounded to float32 and dropped.
+            return _tensor(patches.validate(model.control_points,
+                                            f"{self._where}: {resolved}", copy=False))
         if "time" in props:
             raise ValueError(f"{self._where}: parameter 'time' applies to USD files only")
         if "bpt" in props:
-            return parse_bpt(props["bpt"], f"{self._where}, parameter 'bpt'")
-        return patches.validate(props["control_points"], self._where)
+            return _tensor(parse_bpt(props["bpt"], f"{self._where}, parameter 'bpt'"))
+        value = props["control_points"]
+        if isinstance(value, mi.TensorXf) and dr.type_v(value) == dr.VarType.Float32:
+            checked = patches.source(dr.detach(value), self._where)
+            return mi.TensorXf(value.array, shape=checked.shape)
+        return _tensor(patches.validate(value, self._where, copy=False))
+
+    # ---- Control points ----
+
+    @property
+    def patch_count(self) -> int:
+        """The number of patches ``N``."""
+        return int(self._patch_shape[0])
+
+    def patch_source(self, world: bool = True):
+        """The control points as a :class:`~mi_bezier.core.patches.ControlPoints`: the
+        float32 ``control_points`` parameter itself (no copy), read in float64 chunks, in
+        world space (``to_world`` applied per chunk) or object space. It views the values of
+        the last load or ``params.update()`` (an update makes a new view; this one keeps its
+        values)."""
+        view, owner = self._numpy_view
+        return patches.ControlPoints(view, self._to_world if world else None, owner=owner)
+
+    def _view_parameter(self):
+        """Make the numpy view of the (evaluated) parameter that :meth:`patch_source` reads.
+
+        It is made at loading and at updates, never inside a symbolic loop: Dr.Jit's loops
+        capture the shape's parameter as a symbolic variable while they are recorded (it
+        cannot be read then), and the exact backend may first be needed there."""
+        flat = dr.detach(self._control_points_param).array
+        self._numpy_view = (flat.numpy().reshape(self._patch_shape), flat)
+
+    @property
+    def control_points(self) -> np.ndarray:
+        """``(N, 4, 4, 3)`` float64 control points in object space: the values of the float32
+        ``control_points`` parameter, converted at every access (a new array of 384 bytes a
+        patch; large models read :meth:`patch_source` in chunks instead)."""
+        return self.patch_source(world=False).world()
+
+    @property
+    def control_points_world(self) -> np.ndarray:
+        """``(N, 4, 4, 3)`` float64 control points in world space (``to_world`` applied),
+        computed at every access like :attr:`control_points`."""
+        return self.patch_source().world()
 
     # ---- Exact backend (for Python callers and the exact integrators) ----
 
@@ -203,8 +255,9 @@ class BezierShapeBase:
         call (on a thread of its own, so a first call inside a symbolic loop or a loader's
         thread pool works)."""
         if self._exact is None:
-            world = self.control_points_world
-            self._exact = build_apart(lambda: ExactIntersector(world))
+            # The float64 world copy is read on the build's thread too: reading the
+            # parameter is not permitted inside a symbolic loop of the calling thread.
+            self._exact = build_apart(lambda: ExactIntersector(self.control_points_world))
         return self._exact
 
     def world_control_points(self, patch_index, active=True):
@@ -238,7 +291,9 @@ class BezierShapeBase:
         # Made with the control points, not at first use: a buffer first made inside a
         # symbolic loop cannot be kept for later loops. (Scalar variants have no exact
         # backend.)
-        scale = patch_math.normal_scale(self.control_points_world).astype(np.float32)
+        scale = np.concatenate([patch_math.normal_scale(chunk)
+                                for _, _, chunk in self.patch_source().chunks()])
+        scale = scale.astype(np.float32)
         self._normal_scale = mi.Float(scale) if dr.is_jit_v(mi.Float) else None
 
     def ray_intersect_preliminary(self, ray, prim_index=0, active=True):
@@ -315,8 +370,8 @@ class BezierShapeBase:
             max_error = self.tessellation.max_error if screen is None else None
         if max_error is not None and not max_error > 0.0:
             raise ValueError(f"{self._where}: max_error must be positive, got {max_error}")
-        world = self.control_points_world
-        mesh = build_apart(lambda: tessellate(world, max_error, screen=screen))
+        source = self.patch_source()
+        mesh = build_apart(lambda: tessellate(source, max_error, screen=screen))
         self._install(mesh)
         self.retessellations += 1
 
@@ -344,16 +399,17 @@ class BezierShapeBase:
 
     def _update_vertices(self):
         value = self._control_points_param
-        if dr.width(value) != self.control_points.size:
+        if dr.width(value) != int(np.prod(self._patch_shape)):
             raise ValueError(f"{self._where}: control_points must keep the shape "
-                             f"{self.control_points.shape}")
-        detached = patches.validate(np.array(dr.detach(value)), self._where)
-        world = _transform(detached, self._to_world)
-        self.control_points, self.control_points_world = detached, world
+                             f"{self._patch_shape}")
+        dr.eval(value)  # once: every read below views the evaluated float32 values
+        patches.source(dr.detach(value), self._where)  # checked (finite), not copied
+        self._view_parameter()
         self._exact = None  # rebuilt at the next exact query
         self._set_normal_scale()
         self.generation += 1
-        if self.auto_retessellate and not _tessellation.bound_holds(self.tessellation, world):
+        if self.auto_retessellate and not _tessellation.bound_holds(self.tessellation,
+                                                                    self.patch_source()):
             self.retessellate()
             return
         if self._weld is None:
@@ -363,7 +419,7 @@ class BezierShapeBase:
     # ---- Mitsuba object protocol ----
 
     def to_string(self):
-        return (f"BezierShape[patches={self.control_points.shape[0]}, "
+        return (f"BezierShape[patches={self.patch_count}, "
                 f"triangles={self.tessellation.faces.shape[0]}, "
                 f"max_error={self.tessellation.max_error:.3g}]")
 
@@ -398,16 +454,9 @@ def build_apart(build):
     return result["value"]
 
 
-def _transform(control_points, matrix):
-    """Control points mapped by the affine ``(4, 4)`` ``matrix`` (float64); the same array
-    for the identity (large models keep one copy)."""
-    if np.array_equal(matrix, np.eye(4)):
-        return control_points
-    return control_points @ matrix[:3, :3].T + matrix[:3, 3]
-
-
 def _tensor(control_points):
-    """Control points as the variant's ``mi.TensorXf`` of shape ``(N, 4, 4, 3)``."""
+    """float64 control points rounded to the variant's float32 ``mi.TensorXf`` of shape
+    ``(N, 4, 4, 3)`` (the shape keeps this tensor, not the float64 array)."""
     return mi.TensorXf(control_points.astype(np.float32).reshape(-1), shape=control_points.shape)
 
 

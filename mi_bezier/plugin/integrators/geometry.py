@@ -57,7 +57,7 @@ class ExactGeometry:
         self.emitters = BezierEmitters(scene, self.beziers)
         #: The control-point versions the exact structure was built from.
         self.generations = self._generations()
-        counts = [s.control_points_world.shape[0] for s in self.beziers]
+        counts = [s.patch_count for s in self.beziers]
         #: Patches of Bézier shape ``k`` are ``patch_offsets[k]:patch_offsets[k + 1]`` of
         #: :attr:`exact`.
         self.patch_offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)

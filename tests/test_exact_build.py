@@ -1,0 +1,233 @@
+"""The exact backend's tree build (:mod:`mi_bezier.exact.build`), checked against a float64
+numpy reference of the subdivision: the same leaves (sub-patches), every box of the tree
+conservative for the leaves' control points, every leaf reached once, the memory of the
+arrays the kernel reads no larger than the earlier build's."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import mi_bezier  # noqa: F401  (selects the variant)
+from mi_bezier import load_bpt, models
+from mi_bezier.core.patch import split_curve
+from mi_bezier.core.subdivision import UV_SCALE
+from mi_bezier.exact import build
+from mi_bezier.exact.build import EMPTY, LEAF_BIT, LEAF_MASK, build_tree
+
+TEAPOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "teapot.bpt"
+
+
+def teapot():
+    if not TEAPOT.exists():
+        pytest.skip(f"{TEAPOT} not found")
+    return load_bpt(str(TEAPOT))
+
+
+#: Models: the teapot (poles, a collapsed row), a torus (curved, no pole), the vase (poles
+#: of a surface of revolution), a grid of tori (many patches).
+MODELS = {"teapot": teapot, "torus": models.torus, "vase": models.vase,
+          "tori": lambda: models.grid_of(models.torus(), 12)}
+
+#: ``memory_bytes`` of the earlier build (the full subdivision hierarchy flattened), at the
+#: default leaf flatness and at 0.2.
+EARLIER_MEMORY = {("teapot", 0.05): 699088, ("teapot", 0.2): 55352,
+                  ("torus", 0.05): 103168, ("torus", 0.2): 8832,
+                  ("vase", 0.05): 447040, ("vase", 0.2): 43968}
+
+
+# ---- Reference: the subdivision in numpy, float64 ----
+
+def leaf_error(nets):
+    """``flatness + twist / 4`` of ``(K, 4, 4, 3)`` nets (see ``core.subdivision``)."""
+    P00, P30, P03, P33 = nets[:, 0, 0], nets[:, 3, 0], nets[:, 0, 3], nets[:, 3, 3]
+    distance = np.zeros(nets.shape[0])
+    for i in range(4):
+        a = i / 3.0
+        for j in range(4):
+            b = j / 3.0
+            L = (P00 * (1 - a) + P30 * a) * (1 - b) + (P03 * (1 - a) + P33 * a) * b
+            distance = np.maximum(distance, np.linalg.norm(nets[:, i, j] - L, axis=1))
+    return distance + 0.25 * np.linalg.norm(P00 - P30 - P03 + P33, axis=1)
+
+
+def split(nets, upper_u, upper_v):
+    """The child ``(upper_u, upper_v)`` of each net: de Casteljau along ``u``, then ``v``."""
+    halves = split_curve(*(nets[:, i] for i in range(4)))
+    nets = np.stack(halves[1] if upper_u else halves[0], axis=1)
+    halves = split_curve(*(nets[:, :, j] for j in range(4)))
+    return np.stack(halves[1] if upper_v else halves[0], axis=2)
+
+
+def reference_leaves(cp, leaf_flatness, max_depth=build.DEFAULT_MAX_DEPTH):
+    """Leaves ``{(patch, u0, v0, depth): net}`` of the exact leaf test, breadth first."""
+    nets, patch = cp.copy(), np.arange(cp.shape[0])
+    u = v = np.zeros(cp.shape[0], np.int64)
+    out = {}
+    for depth in range(max_depth + 1):
+        pts = nets.reshape(-1, 16, 3)
+        diag = np.linalg.norm(pts.max(1) - pts.min(1), axis=1)
+        leaf = ((leaf_error(nets) / np.maximum(diag, 1e-300) <= leaf_flatness) | (diag == 0)
+                | (depth == max_depth))
+        for k in np.flatnonzero(leaf):
+            out[(int(patch[k]), int(u[k]), int(v[k]), depth)] = nets[k]
+        inner = ~leaf
+        half = UV_SCALE >> (depth + 1)
+        children = [(split(nets[inner], s, t), u[inner] + s * half, v[inner] + t * half)
+                    for s in (0, 1) for t in (0, 1)]
+        nets = np.concatenate([c[0] for c in children])
+        u = np.concatenate([c[1] for c in children])
+        v = np.concatenate([c[2] for c in children])
+        patch = np.tile(patch[inner], 4)
+        if nets.shape[0] == 0:
+            break
+    return out
+
+
+# ---- Reading the tree back ----
+
+def decoded_nodes(tree):
+    """Each node's four child boxes ``(M, 4, 3)`` lo and hi, decoded as the kernel does
+    (``fma(q, s, o)`` in float32), and the references ``(M, 4)``."""
+    q = tree.node_q.reshape(-1, 16)
+    org = q[:, 0:3].view(np.float32).astype(np.float64)
+    scl = q[:, 3:6].view(np.float32).astype(np.float64)
+    shift = 8 * np.arange(4, dtype=np.uint32)
+    codes_lo = (q[:, 6:9, None] >> shift) & 255                       # (M, 3, 4)
+    codes_hi = (q[:, 9:12, None] >> shift) & 255
+    lo = (org[:, :, None] + codes_lo * scl[:, :, None]).astype(np.float32)
+    hi = (org[:, :, None] + codes_hi * scl[:, :, None]).astype(np.float32)
+    return lo.transpose(0, 2, 1), hi.transpose(0, 2, 1), q[:, 12:16]
+
+
+def leaf_paths(tree):
+    """For every leaf, the boxes on its way from the root: a list of ``(lo, hi)`` per leaf
+    (``(D, 3)`` float32 each), and how often each leaf is reached."""
+    lo, hi, refs = decoded_nodes(tree)
+    paths = [[] for _ in range(tree.leaf_count)]
+    reached = np.zeros(tree.leaf_count, np.int64)
+    stack = [(tree.root, [])]
+    while stack:
+        node, above = stack.pop()
+        for slot in range(4):
+            r = int(refs[node, slot])
+            if r == EMPTY:
+                continue
+            path = above + [(lo[node, slot], hi[node, slot])]
+            if r & LEAF_BIT:
+                paths[r & LEAF_MASK] = path
+                reached[r & LEAF_MASK] += 1
+            else:
+                stack.append((r, path))
+    return paths, reached
+
+
+def tree_leaf_keys(tree):
+    leaves = tree.leaves
+    return [(int(p), int(u), int(v), int(d)) for p, (u, v), d in
+            zip(leaves.patch_index, leaves.uv_min, leaves.depth)]
+
+
+# ---- Tests ----
+
+@pytest.mark.parametrize("name", list(MODELS))
+@pytest.mark.parametrize("leaf_flatness", [0.05, 0.2])
+def test01_leaves_are_the_reference_sub_patches(name, leaf_flatness):
+    """The leaves are exactly the sub-patches of the float64 reference subdivision (patch,
+    corner, depth), each once; the header holds their parameter square and diagonal."""
+    cp = MODELS[name]()
+    tree = build_tree(cp, leaf_flatness)
+    reference = reference_leaves(cp, leaf_flatness)
+    keys = tree_leaf_keys(tree)
+    assert len(keys) == len(set(keys)) == tree.leaf_count
+    assert set(keys) == set(reference)
+    header = tree.leaf_header.reshape(-1, 4).astype(np.float64)
+    nets = np.stack([reference[k] for k in keys]).reshape(-1, 16, 3)
+    diag = np.linalg.norm(nets.max(1) - nets.min(1), axis=1)
+    np.testing.assert_allclose(header[:, 3], diag, rtol=1e-6)
+    size = (UV_SCALE >> tree.leaves.depth) / UV_SCALE
+    np.testing.assert_array_equal(header[:, 2], size)
+    # Leaves ordered by patch (a patch's leaves, and its nodes, lie together).
+    assert np.all(np.diff(tree.leaf_patch.astype(np.int64)) >= 0)
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+@pytest.mark.parametrize("leaf_flatness", [0.05, 0.2])
+def test02_boxes_contain_the_leaf_control_points(name, leaf_flatness):
+    """Every leaf is reached once from the root, and every box on its way (as the kernel
+    decodes it) and its oriented box contain its float64 control points (the reference's)."""
+    cp = MODELS[name]()
+    tree = build_tree(cp, leaf_flatness)
+    reference = reference_leaves(cp, leaf_flatness)
+    paths, reached = leaf_paths(tree)
+    assert np.all(reached == 1)
+    depth = tree.leaves.depth
+    obb = tree.leaf_obb.reshape(-1, 3, 4).astype(np.float64)
+    for k, key in enumerate(tree_leaf_keys(tree)):
+        pts = reference[key].reshape(16, 3)
+        # The quadtree above the leaf has one box per level, the top tree at least one.
+        assert len(paths[k]) >= depth[k] + 1
+        for lo, hi in paths[k]:
+            assert np.all(pts >= lo) and np.all(pts <= hi), (key, lo, hi)
+        a1, a2 = obb[k, 0, :3], obb[k, 1, :3]
+        axes = np.stack([a1, a2, np.cross(a1, a2)])        # as the kernel builds them
+        proj = pts @ axes.T
+        low = np.array([obb[k, 0, 3], obb[k, 1, 3], obb[k, 2, 2]])
+        high = np.array([obb[k, 2, 0], obb[k, 2, 1], obb[k, 2, 3]])
+        assert np.all(proj >= low) and np.all(proj <= high), key
+
+
+@pytest.mark.parametrize("name", ["teapot", "torus", "vase"])
+@pytest.mark.parametrize("leaf_flatness", [0.05, 0.2])
+def test03_memory_no_larger_than_before(name, leaf_flatness):
+    """The arrays the kernel reads take no more bytes than those of the earlier build (which
+    flattened the whole subdivision hierarchy); nodes: one per split, plus the top tree."""
+    cp = MODELS[name]()
+    tree = build_tree(cp, leaf_flatness)
+    assert tree.memory_bytes <= EARLIER_MEMORY[name, leaf_flatness]
+    N = cp.shape[0]
+    assert tree.node_count == (tree.leaf_count - N) // 3 + build._top_node_count(N)
+
+
+def test04_runs_and_batches_do_not_change_the_tree(monkeypatch):
+    """Built in runs of a few patches and small leaf batches, the tree has the same leaves,
+    the same boxes and reaches every leaf once (the run boundaries are invisible)."""
+    cp = models.grid_of(models.torus(), 3)
+    whole = build_tree(cp)
+    monkeypatch.setattr(build, "RUN_LEAVES", 40)
+    monkeypatch.setattr(build, "NET_BATCH", 24)
+    pieces = build_tree(cp)
+    assert tree_leaf_keys(pieces) == tree_leaf_keys(whole)
+    for name in ("leaf_header", "leaf_obb", "leaf_patch", "patch_cp"):
+        np.testing.assert_array_equal(getattr(pieces, name), getattr(whole, name))
+    _, reached = leaf_paths(pieces)
+    assert np.all(reached == 1)
+    assert pieces.node_count == whole.node_count and pieces.stack_size == whole.stack_size
+
+
+@pytest.mark.parametrize("count", list(range(1, 40)) + [63, 64, 65, 257, 1000, 4097])
+def test05_top_tree_node_count(count):
+    """The top tree's node count, known before it is built (to preallocate the nodes),
+    is the count the build makes."""
+    rng = np.random.default_rng(count)
+    lo = rng.uniform(-1, 1, (count, 3))
+    hi = lo + rng.uniform(0, 0.1, (count, 3))
+    boxes, refs, _ = build._top_tree(np.arange(count, dtype=np.uint64), lo.astype(np.float32),
+                                     hi.astype(np.float32), lo, hi, 0)
+    assert boxes.shape[0] == refs.shape[0] == build._top_node_count(count)
+
+
+def test06_compatible_leaf_record_and_checked_parameters():
+    """``tree.hierarchy`` still names the leaves' patches; bad parameters are refused before
+    anything is built."""
+    cp = np.concatenate([models.torus()[:2], models.vase()[:1] + 3.0])
+    tree = build_tree(cp)
+    assert tree.hierarchy.patch_index.max() == 2
+    np.testing.assert_array_equal(tree.hierarchy.patch_index, tree.leaf_patch)
+    for bad in (0.0, -0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="leaf_flatness"):
+            build_tree(cp, bad)
+    with pytest.raises(ValueError, match="max_depth"):
+        build_tree(cp, max_depth=-1)
+    shallow = build_tree(cp, max_depth=1)
+    assert shallow.leaves.depth.max() <= 1
