@@ -4,10 +4,16 @@ For each target of the exact backend, in one process on the same machine:
 
 - throughput: exact intersector vs Embree on the default tessellation (same rays), for teapot
   primary and incoherent rays, a 10,000-patch grid of tori and a 100,000-patch terrain;
+- shadow rays: ``ExactIntersector.test`` vs Embree's ``scene.ray_test`` on rays spawned from
+  the exact hits (``si.spawn_ray_to`` a point light, ``si.spawn_ray`` in random directions);
 - memory: bytes the exact backend keeps vs the default mesh's buffers (positions, normals, uv,
   faces);
 - build: exact build time vs tessellation time (warm), per model;
 - rendering: ``exact_path`` vs ``path`` on ``scenes/teapot.xml`` and ``scenes/showcase.xml``.
+
+The exact rows are given for the default tree and a finer one (``--fine``, its
+``leaf_flatness``; default ``NEWTON_FLATNESS``, the flatness at which leaves need no per-ray
+splitting).
 
 Times are medians of warm runs. Usage::
 
@@ -25,6 +31,7 @@ import numpy as np
 
 from mi_bezier import load_bpt, models
 from mi_bezier.exact import ExactIntersector
+from mi_bezier.exact.build import DEFAULT_LEAF_FLATNESS, NEWTON_FLATNESS
 from mi_bezier.mesh.tessellation import default_max_error, tessellate
 from mi_bezier.plugin.shape import plain_mesh
 
@@ -48,30 +55,97 @@ def mesh_bytes(tess):
     return sum(a.nbytes for a in (tess.positions, tess.normals, tess.texcoords, tess.faces))
 
 
-def model_row(name, cp, rays, runs):
-    """Throughput, memory and build ratios of one model."""
+def shadow_rays(exact, ray, light, seed=0):
+    """Shadow rays as ``exact_path`` spawns them: from the exact hits of ``ray`` (surface
+    points, ``si.spawn_ray_to`` / ``si.spawn_ray``) towards the point ``light`` and in random
+    directions. Returns ``[(label, rays), ...]``."""
+    valid, _, uv, patch = exact.intersect(ray)
+    index = dr.compress(valid)
+    count = dr.width(index)
+    uv = mi.Point2f(dr.gather(mi.Float, mi.Float(uv.x), index),
+                    dr.gather(mi.Float, mi.Float(uv.y), index))
+    geometry = exact.surface(uv, dr.gather(mi.UInt32, mi.UInt32(patch), index))
+    si = dr.zeros(mi.SurfaceInteraction3f, count)
+    si.p, si.n = mi.Point3f(geometry["p"]), mi.Normal3f(geometry["n"])
+    rng = np.random.default_rng(seed)
+    w = rng.normal(size=(count, 3))
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    out = [("to light", si.spawn_ray_to(mi.Point3f(*(float(c) for c in light)))),
+           ("random", si.spawn_ray(mi.Vector3f(*w.T.astype(np.float32))))]
+    for _, r in out:
+        dr.eval(r)
+    return out
+
+
+def model_row(name, cp, rays, runs, fine_flatness, light=None):
+    """Throughput, memory, build and shadow-ray ratios of one model, for the default tree and
+    a finer one (``leaf_flatness = fine_flatness``)."""
     t_tess = seconds(lambda: tessellate(cp, default_max_error(cp)), runs)
-    t_exact_build = seconds(lambda: ExactIntersector(cp), runs)
+    trees = [("default", DEFAULT_LEAF_FLATNESS), ("fine", fine_flatness)]
+    t_build = [seconds(lambda: ExactIntersector(cp, leaf_flatness=f), runs) for _, f in trees]
     tess = tessellate(cp, default_max_error(cp))
-    exact = ExactIntersector(cp)
+    exact = [ExactIntersector(cp, leaf_flatness=f) for _, f in trees]
     scene = mi.load_dict({"type": "scene", "m": plain_mesh(tess, "m")})
     out = dict(name=name, patches=len(cp), triangles=tess.faces.shape[0],
-               memory=exact.memory_bytes / mesh_bytes(tess),
-               build=t_exact_build / t_tess, t_build=t_exact_build, t_tess=t_tess)
-    for label, ray in rays:
-        def run_exact():
-            dr.eval(exact.intersect(ray))
-            dr.sync_thread()
+               leaves=[X.leaf_count for X in exact],
+               memory=[X.memory_bytes / mesh_bytes(tess) for X in exact],
+               build=[t / t_tess for t in t_build], t_build=t_build, t_tess=t_tess, rays={},
+               shadow={})
 
-        def run_embree():
-            pi = scene.ray_intersect_preliminary(ray)
-            dr.eval(pi.t, pi.prim_uv, pi.prim_index)
-            dr.sync_thread()
+    def embree_intersect(ray):
+        pi = scene.ray_intersect_preliminary(ray)
+        dr.eval(pi.t, pi.prim_uv, pi.prim_index)
+        dr.sync_thread()
 
-        t_exact, t_embree = timed((run_exact, run_embree), runs)
+    def embree_test(ray):
+        dr.eval(scene.ray_test(ray))
+        dr.sync_thread()
+
+    def compare(ray, query, embree):
+        """Mrays/s (wall) of each exact tree and of Embree on ``ray`` (alternating runs), and
+        the exact trees' ratios to Embree in CPU time."""
+        fns = [lambda X=X: (dr.eval(query(X, ray)), dr.sync_thread()) for X in exact]
+        wall, cpu = timed(fns + [lambda: embree(ray)], runs, cpu=True)
         count = dr.width(ray)
-        out[label] = (count / t_exact / 1e6, count / t_embree / 1e6)
+        return [count / t / 1e6 for t in wall], [cpu[-1] / c for c in cpu[:-1]]
+
+    for label, ray in rays:
+        out["rays"][label] = compare(ray, lambda X, r: X.intersect(r), embree_intersect)
+    if light is not None:
+        for label, ray in shadow_rays(exact[0], rays[0][1], light):
+            out["shadow"][label] = compare(ray, lambda X, r: X.test(r), embree_test)
     return out
+
+
+def print_rows(rows, fine_flatness):
+    """The scorecard table: per model and ray set, each tree's ratio to Embree."""
+    print(f"{'model':<14} {'patches':>8} {'triangles':>10} {'rays':<17} {'embree Mr/s':>11} "
+          f"{'default Mr/s':>12} {'ratio':>6} {'(cpu)':>6} {'fine Mr/s':>11} {'ratio':>6} "
+          f"{'(cpu)':>6}")
+    for r in rows:
+        for kind, table in (("", r["rays"]), ("shadow ", r["shadow"])):
+            for label, ((e_default, e_fine, m), (c_default, c_fine)) in table.items():
+                print(f"{r['name']:<14} {r['patches']:>8} {r['triangles']:>10} "
+                      f"{kind + label:<17} {m:>11.2f} {e_default:>12.2f} {e_default / m:>6.2f} "
+                      f"{c_default:>6.2f} {e_fine:>11.2f} {e_fine / m:>6.2f} "
+                      f"{c_fine:>6.2f}")
+    print(f"\nMemory and build (exact / mesh), default tree (leaf_flatness "
+          f"{DEFAULT_LEAF_FLATNESS}) and fine tree ({fine_flatness}); targets: memory <= 0.1, "
+          "build <= 0.2")
+    print(f"{'model':<14} {'leaves':>9} {'memory':>7} {'build':>6} | {'leaves':>9} {'memory':>7} "
+          f"{'build':>6}")
+    for r in rows:
+        print(f"{r['name']:<14} " + " | ".join(
+            f"{r['leaves'][k]:>9} {r['memory'][k]:>7.3f} {r['build'][k]:>6.2f}" for k in (0, 1)))
+    print("build: exact build s (default, fine) / tessellation s = "
+          + ", ".join(f"{r['name']} {r['t_build'][0]:.2f}, {r['t_build'][1]:.2f} / "
+                      f"{r['t_tess']:.2f}" for r in rows))
+
+
+def light_above(lo, hi):
+    """A point light above and in front of the box ``[lo, hi]`` (outside it)."""
+    centre, size = 0.5 * (lo + hi), float(np.linalg.norm(hi - lo))
+    return centre + np.array([0.4, -0.6, 0.9]) * size
 
 
 def render_ratio(scene_file, spp, res, runs):
@@ -98,6 +172,8 @@ def main():
     parser.add_argument("--res", type=int, default=512, help="rays per side (res² rays)")
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--quick", action="store_true", help="smaller models and renders")
+    parser.add_argument("--fine", type=float, default=NEWTON_FLATNESS,
+                        help="leaf_flatness of the finer tree compared with the default one")
     args = parser.parse_args()
     mi.set_variant("llvm_ad_rgb")
 
@@ -107,7 +183,8 @@ def main():
         lo, hi = teapot.reshape(-1, 3).min(0), teapot.reshape(-1, 3).max(0)
         rows.append(model_row("teapot", teapot, [
             ("primary", primary_rays([0, -9, 5], [0.2, 0, 1.5], args.res)),
-            ("incoherent", incoherent_rays(lo, hi, args.res ** 2))], args.runs))
+            ("incoherent", incoherent_rays(lo, hi, args.res ** 2))], args.runs, args.fine,
+            light=light_above(lo, hi)))
     tori = models.grid_of(models.torus(), 625)
     n_terrain = 100 if args.quick else 316
     terrain = models.terrain(n=n_terrain, size=20.0)
@@ -117,22 +194,13 @@ def main():
         centre, size = 0.5 * (lo + hi), float(np.linalg.norm(hi - lo))
         eye = centre + np.array([0.3, -0.9, 0.6]) * size
         rows.append(model_row(name, cp, [("primary", primary_rays(eye, centre, args.res))],
-                              args.runs))
+                              args.runs, args.fine, light=light_above(lo, hi)))
 
-    print(f"\nExact backend vs mesh backend, {args.res}x{args.res} rays, median of "
-          f"{args.runs} warm runs (ratios: exact / mesh; targets: throughput >= 1, "
-          "memory <= 0.1, build <= 0.2)")
-    print(f"{'model':<14} {'patches':>8} {'triangles':>10} {'rays':<11} {'exact Mr/s':>10} "
-          f"{'embree Mr/s':>11} {'ratio':>6} {'memory':>7} {'build':>6}")
-    for r in rows:
-        for label in ("primary", "incoherent"):
-            if label in r:
-                e, m = r[label]
-                print(f"{r['name']:<14} {r['patches']:>8} {r['triangles']:>10} {label:<11} "
-                      f"{e:>10.2f} {m:>11.2f} {e / m:>6.2f} {r['memory']:>7.3f} "
-                      f"{r['build']:>6.2f}")
-    print("build: exact build s / tessellation s = "
-          + ", ".join(f"{r['name']} {r['t_build']:.2f}/{r['t_tess']:.2f}" for r in rows))
+    print(f"\nExact backend vs mesh backend (Embree on the default mesh), {args.res}x{args.res} "
+          f"rays, median of {args.runs} warm runs; ratio = exact / Embree (target >= 1); "
+          "shadow rays: ExactIntersector.test vs scene.ray_test, spawned from the exact hits "
+          "of the first ray set")
+    print_rows(rows, args.fine)
 
     print("\nRendering: exact_path / path (target <= 1.5)")
     spp = 4 if args.quick else 16

@@ -69,18 +69,31 @@ def incoherent_rays(lo, hi, count, seed=0):
     return ray
 
 
-def timed(fns, runs):
+def timed(fns, runs, cpu=False):
     """Median seconds of each function. The runs alternate between the functions, so that on
-    a shared machine a burst of other work slows all of them alike (the ratio stays fair)."""
+    a shared machine a burst of other work slows all of them alike (the ratio stays fair).
+
+    Args:
+        fns: functions without arguments.
+        runs: timed runs of each (after one warm-up run).
+        cpu: also return the median CPU seconds of the process (all its threads, Dr.Jit's
+            pool included), which other jobs on the machine disturb less than wall time.
+
+    Returns:
+        A list of median wall seconds, or with ``cpu`` a pair of lists ``(wall, cpu)``.
+    """
     for fn in fns:
         fn()                                           # warm-up: compiles the kernel
     times = [[] for _ in fns]
+    cpu_times = [[] for _ in fns]
     for _ in range(runs):
-        for fn, ts in zip(fns, times):
-            start = time.perf_counter()
+        for fn, ts, cs in zip(fns, times, cpu_times):
+            start, cpu_start = time.perf_counter(), time.process_time()
             fn()
             ts.append(time.perf_counter() - start)
-    return [float(np.median(ts)) for ts in times]
+            cs.append(time.process_time() - cpu_start)
+    wall = [float(np.median(ts)) for ts in times]
+    return (wall, [float(np.median(cs)) for cs in cpu_times]) if cpu else wall
 
 
 def bench(name, cp, ray, runs):

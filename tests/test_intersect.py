@@ -22,10 +22,17 @@ import reference  # noqa: E402
 
 from mi_bezier import load_bpt  # noqa: E402
 from mi_bezier.exact import ExactIntersector  # noqa: E402
+from mi_bezier.exact.build import DEFAULT_LEAF_FLATNESS, NEWTON_FLATNESS  # noqa: E402
 from mi_bezier.mesh.tessellation import tessellate
 from mi_bezier.plugin.shape import plain_mesh
 
 TEAPOT = "/work/shared/data/teapot.bpt"
+#: The accuracy tests run on a fine tree (leaves Newton solves as they are), on the default
+#: (coarse) tree and on a coarser one (curved leaves, which the kernel solves directly where
+#: it can prove the root and splits per ray where it cannot): the default 0.2 (four leaves
+#: per patch of the tori grid, ~45° each) and 0.4 (one per patch, ~90°).
+FLATNESS = pytest.mark.parametrize("leaf_flatness", [NEWTON_FLATNESS, DEFAULT_LEAF_FLATNESS, 0.4],
+                                   ids=["fine", "default", "coarsest"])
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -114,9 +121,10 @@ def mesh_scene(cp, max_error):
 
 # ---- Analytic patches ----
 
-def test01_plane_closed_form():
+@FLATNESS
+def test01_plane_closed_form(leaf_flatness):
     cp = plane_patch()
-    X = ExactIntersector(cp)
+    X = ExactIntersector(cp, leaf_flatness=leaf_flatness)
     rng = np.random.default_rng(1)
     n = 4000
     target = np.stack([rng.uniform(-0.2, 1.2, n), rng.uniform(-0.2, 1.2, n), np.zeros(n)], 1)
@@ -140,11 +148,12 @@ def test01_plane_closed_form():
           f"worst |dt|/diag {np.abs(t[sel] - 1).max() / diagonal(cp):.2e}")
 
 
-def test02_bilinear_closed_form():
+@FLATNESS
+def test02_bilinear_closed_form(leaf_flatness):
     h = 0.7
     corners = np.array([[[0, 0, 0], [0, 1, 0]], [[1, 0, 0], [1, 1, h]]], dtype=np.float64)
     cp = elevate_to_cubic(corners)[None]        # S(u, v) = (u, v, h u v)
-    X = ExactIntersector(cp)
+    X = ExactIntersector(cp, leaf_flatness=leaf_flatness)
     rng = np.random.default_rng(2)
     n = 4000
     x, y = rng.uniform(0.001, 0.999, n), rng.uniform(0.001, 0.999, n)
@@ -171,10 +180,11 @@ def parabolic_patch(a=1.0):
     return elevate_to_cubic(net)[None]
 
 
-def test03_parabolic_cylinder_closed_form():
+@FLATNESS
+def test03_parabolic_cylinder_closed_form(leaf_flatness):
     a = 1.0
     cp = parabolic_patch(a)
-    X = ExactIntersector(cp)
+    X = ExactIntersector(cp, leaf_flatness=leaf_flatness)
     rng = np.random.default_rng(4)
     n = 4000
     # Rays in the x-z plane (y fixed): solve a x² = z for x = ox + s dx, z = oz + s dz.
@@ -207,7 +217,8 @@ def test03_parabolic_cylinder_closed_form():
     assert worst < 1e-5 * diagonal(cp) * 10
 
 
-def test04_folded_patch_nearest_root():
+@FLATNESS
+def test04_folded_patch_nearest_root(leaf_flatness):
     """An S-shaped patch that a vertical ray crosses three times: the nearest root wins."""
     # z = 0 plane folded over in x: x(u) runs 0 → 1 → 0 → 1 with height rising.
     net = np.zeros((4, 2, 3))
@@ -216,7 +227,7 @@ def test04_folded_patch_nearest_root():
         for j in range(2):
             net[i, j] = [xs[i], j, zs[i]]
     cp = elevate_to_cubic(net)[None]
-    X = ExactIntersector(cp)
+    X = ExactIntersector(cp, leaf_flatness=leaf_flatness)
     rng = np.random.default_rng(5)
     n = 3000
     o = np.stack([rng.uniform(0.0, 1.0, n), rng.uniform(0.05, 0.95, n), np.full(n, 3.0)], 1)
@@ -235,9 +246,10 @@ def test04_folded_patch_nearest_root():
 
 # ---- The teapot ----
 
-def test05_teapot_against_reference():
+@FLATNESS
+def test05_teapot_against_reference(leaf_flatness):
     cp = teapot()
-    X = ExactIntersector(cp)
+    X = ExactIntersector(cp, leaf_flatness=leaf_flatness)
     o, d = camera_rays(cp, 6000, 6)
     ref = reference.intersect(cp, o, d)
     valid, t, uv, index = trace(X, o, d)
@@ -246,11 +258,12 @@ def test05_teapot_against_reference():
     assert np.abs(uv[both] - np.stack([ref["u"], ref["v"]], 1)[both]).max() < 1e-3
 
 
-def test06_teapot_mesh_coverage():
+@FLATNESS
+def test06_teapot_mesh_coverage(leaf_flatness):
     """Hit/miss agrees with Embree on a fine tessellation except at silhouettes."""
     cp = teapot()
     diag = diagonal(cp)
-    X = ExactIntersector(cp)
+    X = ExactIntersector(cp, leaf_flatness=leaf_flatness)
     scene = mesh_scene(cp, 1e-5 * diag)
     res = 160
     sensor = mi.load_dict({
@@ -276,10 +289,11 @@ def test06_teapot_mesh_coverage():
     assert np.median(dt) < 1e-5 and np.quantile(dt, 0.99) < 1e-4
 
 
-def test07_seams():
+@FLATNESS
+def test07_seams(leaf_flatness):
     """Rays aimed exactly at shared patch edges, at several crossing angles, all hit."""
     cp = teapot()
-    X = ExactIntersector(cp)
+    X = ExactIntersector(cp, leaf_flatness=leaf_flatness)
     rng = np.random.default_rng(7)
     # Points on the v = 1 / u = 1 edges of every patch, where most teapot patches meet.
     s = np.linspace(0.05, 0.95, 7)
@@ -320,10 +334,11 @@ def test07_seams():
     assert valid.all()
 
 
-def test08_poles():
+@FLATNESS
+def test08_poles(leaf_flatness):
     """Rays at the collapsed edges of the lid and bottom: hits with a finite, unit normal."""
     cp = teapot()
-    X = ExactIntersector(cp)
+    X = ExactIntersector(cp, leaf_flatness=leaf_flatness)
     flat = cp.reshape(len(cp), 4, 4, 3)
     poles = []
     for P in flat:
@@ -357,7 +372,8 @@ def test08_poles():
         assert np.all(np.isfinite(g["n"].numpy()))
 
 
-def test09_scales_and_transforms():
+@FLATNESS
+def test09_scales_and_transforms(leaf_flatness):
     """Scaled (1e-3, 1e4), rotated and translated teapots: results transform along."""
     cp0 = teapot()
     o0, d0 = camera_rays(cp0, 1500, 9)
@@ -369,17 +385,18 @@ def test09_scales_and_transforms():
         c = np.array([shift, -shift, 0.5 * shift])
         cp = cp0 @ R.T + c
         o, d = o0 @ R.T + c, d0 @ R.T
-        X = ExactIntersector(cp)
+        X = ExactIntersector(cp, leaf_flatness=leaf_flatness)
         valid, t, _, _ = trace(X, o, d)
         compare(f"teapot x{scale:g} +{shift:g}", cp, o, d, valid, t, ref, max_rel_dt=2e-4,
                 max_bad_fraction=0.0, excuse_grazing=0.01)
 
 
-def test10_grazing_rays():
+@FLATNESS
+def test10_grazing_rays(leaf_flatness):
     """Rays nearly tangent to the parabolic cylinder: no holes, no false hits."""
     a = 1.0
     cp = parabolic_patch(a)
-    X = ExactIntersector(cp)
+    X = ExactIntersector(cp, leaf_flatness=leaf_flatness)
     rng = np.random.default_rng(10)
     n = 4000
     # Tangent lines of z = a x² at x0 have slope 2 a x0; shift them up or down by a little.
@@ -411,11 +428,12 @@ def bezier_shape(cp, **extra):
         cp.astype(np.float32).ravel(), shape=cp.shape), **extra})
 
 
-def test11_spawned_rays_do_not_rehit():
+@FLATNESS
+def test11_spawned_rays_do_not_rehit(leaf_flatness):
     """A ray spawned from a hit (``si.spawn_ray``) does not find the same point again."""
     cp = teapot()
     shape = bezier_shape(cp)
-    X = shape.exact_intersector()
+    X = ExactIntersector(cp, leaf_flatness=leaf_flatness)
     o, d = camera_rays(cp, 4000, 11)
     valid, t, uv, index = trace(X, o, d)
     o, d, t, uv, index = o[valid], d[valid], t[valid], uv[valid], index[valid]
@@ -445,9 +463,10 @@ def test11_spawned_rays_do_not_rehit():
             excuse_grazing=0.01)
 
 
-def test12_degenerate_rays_and_maxt():
+@FLATNESS
+def test12_degenerate_rays_and_maxt(leaf_flatness):
     cp = teapot()
-    X = ExactIntersector(cp)
+    X = ExactIntersector(cp, leaf_flatness=leaf_flatness)
     nan, inf = float("nan"), float("inf")
     o = np.array([[0, -8, 1.5], [0, -8, 1.5], [0, -8, 1.5], [nan, 0, 0], [inf, 0, 0],
                   [0, -8, 1.5]], dtype=np.float64)
@@ -470,9 +489,10 @@ def test12_degenerate_rays_and_maxt():
     assert not X.intersect(ray)[0].numpy().any()
 
 
-def test13_surface_interaction():
+@FLATNESS
+def test13_surface_interaction(leaf_flatness):
     cp = teapot()
-    X = ExactIntersector(cp)
+    X = ExactIntersector(cp, leaf_flatness=leaf_flatness)
     o, d = camera_rays(cp, 2000, 14)
     valid, t, uv, index = trace(X, o, d)
     ray = mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)))
@@ -549,8 +569,9 @@ def test18_builds_for_every_model_and_flat_patches(variant_llvm_ad_rgb, offset):
     assert float(t[0]) == pytest.approx(1.3, abs=1e-5 + 1e-6 * offset)  # float32 at offset
 
 
+@FLATNESS
 @pytest.mark.parametrize("count", [1, 2, 3, 4, 5, 17, 300])
-def test19_tree_reaches_every_leaf_once(count):
+def test19_tree_reaches_every_leaf_once(count, leaf_flatness):
     """The box tree over the patches (built top-down) reaches every leaf exactly once from the
     root, for patch counts around the node width; its rays agree with the reference."""
     from mi_bezier.exact.build import EMPTY, LEAF_BIT, LEAF_MASK
@@ -558,7 +579,7 @@ def test19_tree_reaches_every_leaf_once(count):
     base = plane_patch()[0]
     cp = np.stack([base * rng.uniform(0.2, 1.0) + rng.uniform(-5, 5, 3) for _ in range(count)])
     cp[..., 2] += 0.3 * np.sin(cp[..., 0])                        # a little curvature
-    tree = ExactIntersector(cp).tree
+    tree = ExactIntersector(cp, leaf_flatness=leaf_flatness).tree
     refs = tree.node_q.reshape(-1, 16)[:, 12:16]
     seen, stack = [], [tree.root]
     while stack:
@@ -571,7 +592,7 @@ def test19_tree_reaches_every_leaf_once(count):
                 stack.append(int(r))
     assert sorted(seen) == list(range(tree.leaf_count))
     o, d = camera_rays(cp, 1000, count)
-    valid, t, uv, _ = trace(ExactIntersector(cp), o, d)
+    valid, t, uv, _ = trace(ExactIntersector(cp, leaf_flatness=leaf_flatness), o, d)
     ref = reference.intersect(cp, o, d)
     # Roots up to BORDER_MARGIN past a patch's open border count as hits (so that rays at a
     # shared edge find a side); with 300 patches' open borders a ray may graze one.

@@ -43,12 +43,17 @@ from ..core import patches
 from ..core.subdivision import (UV_BITS, UV_SCALE, array_module, backend_array, child_net,
                                 bounds, frozen, subdivide_leaves)
 
-#: A leaf is accepted when its control points lie within this fraction of its bounding-box
-#: diagonal of its corners' bilinear patch (about 20° of bending): Newton converges from the
-#: two-triangle start, and a ray hits such a leaf at most once unless it grazes it. (0.1 is
-#: 5-10 % faster but its residual tolerance, relative to the leaf size, accepted false
-#: nearer roots on grazing rays: keep 0.05.)
-DEFAULT_LEAF_FLATNESS = 0.05
+#: Leaves this flat (control points within this fraction of the leaf's bounding-box diagonal
+#: of its corners' bilinear patch, about 20° of bending) are solved by Newton from the
+#: two-triangle start: a ray hits such a leaf at most once unless it grazes it. The kernel
+#: sizes its residual tolerance and its per-ray splitting on this leaf size.
+NEWTON_FLATNESS = 0.05
+#: The default leaf criterion (a coarse tree, about 45° per leaf): the kernel solves such a
+#: leaf directly where it can prove the root and splits it per ray where it cannot
+#: (silhouettes, folds). Against ``NEWTON_FLATNESS`` leaves it keeps 1/11 of the memory and
+#: builds about 10x faster, and traces 0.80-0.86x as fast on curved models
+#: (``benchmarks/bench_exact.py``).
+DEFAULT_LEAF_FLATNESS = 0.2
 #: Deepest subdivision level of the leaves.
 DEFAULT_MAX_DEPTH = 10
 #: Deepest split of a leaf, during traversal, where the ray may meet it more than once (at

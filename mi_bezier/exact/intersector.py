@@ -88,14 +88,21 @@ class ExactIntersector:
         valid, t, u, v, index = trace(B, o, d, maxt, active, False, stats)
         return valid, t, B.types.Array2f(u, v), index
 
-    def test(self, ray, active=True):
-        """Whether each ray hits any patch in ``(0, ray.maxt)``; stops at the first hit.
+    def test(self, ray, active=True, stats=None):
+        """Whether each ray hits any patch in ``(0, ray.maxt)`` (shadow rays); a lane stops
+        at the first root it accepts, which need not be the nearest.
+
+        Args:
+            ray: as for :meth:`intersect`.
+            active: lane mask.
+            stats: ``None``, or a dict that receives per-ray traversal counts (as for
+                :meth:`intersect`).
 
         Returns:
             ``Bool`` of the rays' backend.
         """
         B, o, d, maxt, active = self._inputs(ray, active)
-        return trace(B, o, d, maxt, active, True)[0]
+        return trace(B, o, d, maxt, active, True, stats)[0]
 
     def surface(self, uv, patch_index, active=True):
         """Geometry on the patches at ``(u, v)`` (float32 control points).

@@ -29,12 +29,22 @@ tree) uploaded to one backend (:class:`Buffers`), and works on detached ``drjit.
 - uniqueness: an interval bound on ``det(F_u, F_v)`` over the leaf proves that the ray meets it
   at most once; at a pole (an edge collapsed to a point) the collapsed edge's factor is taken
   out of the derivative across it first (:func:`_unique_root_pole`), as that test could never
-  succeed there. Where it cannot (grazing rays, silhouettes, folds), the leaf is split
-  on the fly into four sub-rectangles (de Casteljau on the projected points), down to
-  :data:`MAX_SUB_DEPTH` levels, so the nearest of several roots is found. Children whose hull
-  misses the ray are dropped at the split; the others are pushed nearest on top. After a leaf
-  step, stack entries that its hit culled are dropped in a tight loop
-  (:func:`_skip_culled`), not one descent iteration each.
+  succeed there. Before that, the net is mapped by the adjugate of its mean Jacobian
+  (:func:`_precondition`), which leaves the sign test exact and tightens its boxes. Where it
+  cannot (grazing rays, silhouettes, folds), the leaf is split on the fly into four
+  sub-rectangles (de Casteljau on the projected points), down to
+  :attr:`Buffers.max_sub_depth` levels, so the nearest of several roots is found. Children
+  whose hull misses the ray are dropped at the split; the others are pushed nearest on top.
+  After a leaf step, stack entries that its hit culled are dropped in a tight loop
+  (:func:`_skip_culled`), not one descent iteration each;
+- a coarse tree (``leaf_flatness`` above the default, a fraction of the memory) has leaves
+  too curved to trust Newton's misses. Newton runs on them all the same, and the answer is
+  kept without a split where it is proven: a settled root inside the (sub-)leaf that the
+  uniqueness test shows to be the ray line's only point there (at any ``t``: the surface
+  point a shadow ray starts from counts). Only the rest are split, per ray (silhouettes,
+  mostly), and :func:`_flat` is evaluated only there; a coarse tree's leaves may be split
+  deeper than the default's (:attr:`Buffers.max_sub_depth`). A shadow ray (``any_hit``) splits no
+  leaf where it has found its hit.
 
 Performance notes (LLVM backend): min/max are compare-and-select (:func:`_fmin`), one
 instruction where ``dr.minimum`` is several. The 4-wide gathers (``dr.gather(Array4f, ...)``)
@@ -54,7 +64,7 @@ import drjit as dr
 import numpy as np
 
 from ..core import patch as patch_math
-from .build import (DEFAULT_LEAF_FLATNESS, DEVICE_ARRAYS, EMPTY, LEAF_BIT, LEAF_MASK,
+from .build import (NEWTON_FLATNESS, DEVICE_ARRAYS, EMPTY, LEAF_BIT, LEAF_MASK,
                     MAX_SUB_DEPTH, SUB_BIT, Tree)
 
 #: Newton steps per leaf (quadratic convergence from a start inside a flat leaf).
@@ -63,6 +73,9 @@ NEWTON_STEPS = 6
 #: (in sub-leaf parameter units, about one float32 ulp of 1).
 NEWTON_FIXED_STEPS = 3
 NEWTON_CONVERGED = 1e-7
+#: A root counts as settled (a proof that the (sub-)leaf holds no other, with the uniqueness
+#: test) when Newton's last step was below this (sub-leaf parameter units).
+NEWTON_SETTLED = 1e-4
 #: Accepted overshoot of a root past a leaf edge inside the patch (leaf-local units).
 INTERIOR_MARGIN = 0.05
 #: Accepted overshoot past the patch's own border (leaf-local units): wide enough for float32
@@ -82,6 +95,10 @@ RESIDUAL_ROUNDING = 1e-6
 LOOP_MODE = "symbolic"
 
 STATISTICS = ("steps", "nodes", "leaves", "newton", "splits")
+
+#: Resolution of a sub-rectangle code (:func:`_sub_rect`): 8 bits per parameter, so leaves
+#: split during traversal at most this deep.
+SUB_CODE_DEPTH = 8
 
 
 class Types:
@@ -123,9 +140,21 @@ class Buffers:
             setattr(self, name, (T.UInt32 if array.dtype.kind == "u" else T.Float)(
                 _aligned(array)))
         self.root = tree.root
-        self.stack_size = tree.stack_size
+        #: How deep a leaf may be split during traversal: the tree's
+        #: :data:`~mi_bezier.exact.build.MAX_SUB_DEPTH`, one level deeper for each doubling of
+        #: ``leaf_flatness`` over the default (leaves grow like the flatness), so the smallest
+        #: sub-leaves are as small as the default tree's and nearest roots at grazing rays and
+        #: folds are resolved as finely; the stack grows by the pushes of the extra levels.
+        extra = max(0, int(np.ceil(np.log2(tree.leaf_flatness / NEWTON_FLATNESS) - 1e-9)))
+        self.max_sub_depth = min(SUB_CODE_DEPTH, MAX_SUB_DEPTH + extra)
+        self.stack_size = tree.stack_size + 4 * (self.max_sub_depth - MAX_SUB_DEPTH)
         #: Whether leaves may be too curved for Newton (a coarse tree), refined per ray.
-        self.refine = tree.leaf_flatness > DEFAULT_LEAF_FLATNESS
+        self.refine = tree.leaf_flatness > NEWTON_FLATNESS
+        #: The largest (sub-)leaf side, in leaf units, that the residual tolerance grows with:
+        #: a coarse tree's leaves are about ``leaf_flatness / NEWTON_FLATNESS`` times
+        #: the default's (flatness grows like size), and its roots are accepted within the
+        #: tolerance of a default-sized leaf, so a near miss is no likelier to count as a hit.
+        self.tolerance_side = min(1.0, NEWTON_FLATNESS / tree.leaf_flatness)
 
 
 def _aligned(array):
@@ -296,7 +325,7 @@ def _traverse(B, ray, t_max, active, any_hit, stats=None):
         # ---- Leaf step ----
         if ~done:
             hit, sp, candidate, split = _visit_leaf(B, cur & LEAF_MASK, cur_sub, cur_t, ray,
-                                                    hit, stack, stack_sub, sp)
+                                                    hit, stack, stack_sub, sp, any_hit)
             if stats is not None:
                 n_leaves += 1
                 n_newton += dr.select(candidate, one, zero)
@@ -434,7 +463,7 @@ def _obb_keep(B, leaf, ray, t_best):
     return near <= far * (1.0 + 4.8e-7)
 
 
-def _visit_leaf(B, leaf, sub, entry_t, ray, hit, stack, stack_sub, sp):
+def _visit_leaf(B, leaf, sub, entry_t, ray, hit, stack, stack_sub, sp, any_hit=False):
     """Newton on one leaf (or a sub-rectangle of it).
 
     Returns ``(hit, sp, candidate, split)``: the updated best hit and stack, whether Newton ran
@@ -442,8 +471,8 @@ def _visit_leaf(B, leaf, sub, entry_t, ray, hit, stack, stack_sub, sp):
 
     A (sub-)leaf where the ray might meet the surface more than once (the projected Jacobian
     cannot be shown to keep its sign) is split into four, pushed on the stack, unless it is
-    at :data:`MAX_SUB_DEPTH`; a root found there still counts (it is a true root) and bounds
-    the search in the children.
+    at :attr:`Buffers.max_sub_depth`; a root found there still counts (it is a true root) and
+    bounds the search in the children.
     """
     T = B.types
     header = dr.gather(T.Array4f, B.leaf_header, leaf)
@@ -467,44 +496,66 @@ def _visit_leaf(B, leaf, sub, entry_t, ray, hit, stack, stack_sub, sp):
 
     # ---- Cull: the convex hull of the projected control points must contain the ray ----
     x_lo, x_hi, y_lo, y_hi, z_lo, z_hi = q.bounds()
-    tol = RESIDUAL_RELATIVE * header.w * rect.side + RESIDUAL_ROUNDING * (ray.o_scale + _fmax(
-        dr.abs(z_lo), dr.abs(z_hi)))
+    tol = RESIDUAL_RELATIVE * header.w * _fmin(rect.side, B.tolerance_side) + \
+        RESIDUAL_ROUNDING * (ray.o_scale + _fmax(dr.abs(z_lo), dr.abs(z_hi)))
     candidate = (x_lo <= tol) & (x_hi >= -tol) & (y_lo <= tol) & (y_hi >= -tol) & \
         (z_hi > 0.0) & (z_lo <= hit.t)
     candidate &= ~_separated(q.x, q.y, tol)
-    # A tree built coarser than Newton needs is refined here, per ray: a (sub-)leaf that is
-    # still curved is split instead of solved (down to MAX_SUB_DEPTH).
+    found, t, ul, vl, unique, proven = _solve_candidates(T, candidate, q, tol, hit.t, cell,
+                                                         rect)
+    # A tree built coarser than Newton needs: a (sub-)leaf that is still curved is split, per
+    # ray, down to B.max_sub_depth, unless Newton's answer is proven (a root inside the
+    # (sub-)leaf's own square that the uniqueness test shows to be the only point of the
+    # ray's line there; accepted or, at t <= 0 or beyond the best hit, not). A root accepted
+    # there is a true root either way (the residual test is the default leaves'), and bounds
+    # the search in the children.
     curved = dr.zeros(T.Bool, dr.width(candidate))
     if B.refine:
-        curved = ~_flat(q, x_hi - x_lo, y_hi - y_lo, z_hi - z_lo) & \
-            (rect.depth < MAX_SUB_DEPTH)
-    found, t, ul, vl, unique = _solve_candidates(T, candidate & ~curved, q, tol, hit.t, cell,
-                                                 rect)
+        curved = _curved_unproven(T, candidate & ~proven & (rect.depth < B.max_sub_depth),
+                                  q, x_hi - x_lo, y_hi - y_lo, z_hi - z_lo)
     hit = Hit(t=dr.select(found, t, hit.t),
               u=dr.select(found, dr.clip(dr.fma(ul, cell.size, cell.u0), 0.0, 1.0), hit.u),
               v=dr.select(found, dr.clip(dr.fma(vl, cell.size, cell.v0), 0.0, 1.0), hit.v),
               patch=dr.select(found, patch, hit.patch))
 
     # ---- Undecided: split into four sub-rectangles ----
-    split = candidate & (~unique | curved) & (rect.depth < MAX_SUB_DEPTH) & (z_lo <= hit.t)
+    split = candidate & (~unique | curved) & (rect.depth < B.max_sub_depth) & \
+        (z_lo <= hit.t)
+    if any_hit:
+        split &= ~found          # the lane is done: a shadow ray needs no nearer root
     sp = _push_children(T, split, leaf, sub, rect, q, tol, entry_t, hit.t, stack, stack_sub,
                         sp)
     return hit, sp, candidate, split
 
 
 @dr.syntax
+def _curved_unproven(T, unproven, q, dx, dy, dz):
+    """Whether an ``unproven`` candidate (sub-)leaf (see :func:`_solve_candidates`) that can
+    still be split is too curved to trust Newton's answer (:func:`_flat`, whose arguments
+    ``dx, dy, dz`` are the net's extents); only those lanes evaluate it."""
+    curved = dr.zeros(T.Bool, dr.width(unproven))
+    if unproven:
+        curved = ~_flat(q, dx, dy, dz)
+    return curved
+
+
+@dr.syntax
 def _solve_candidates(T, candidate, q, tol, t_best, cell, rect):
     """Newton and the uniqueness test, only where the hull test left a candidate.
 
-    Returns ``(found, t, ul, vl, unique)``: the root's distance and leaf-local parameters.
+    Returns ``(found, t, ul, vl, unique, proven)``: whether a root was accepted, its distance
+    and leaf-local parameters, whether the uniqueness test succeeded, and whether the ray's
+    line is proven to meet the (sub-)leaf only at the root Newton settled on (any ``t``;
+    inside the (sub-)leaf's own square, not its margins; see :data:`NEWTON_SETTLED`).
     """
     width = dr.width(candidate)
     found = dr.zeros(T.Bool, width)
+    proven = dr.zeros(T.Bool, width)
     unique = dr.full(T.Bool, True, width)
     t, ul, vl = dr.zeros(T.Float, width), dr.zeros(T.Float, width), dr.zeros(T.Float, width)
     if candidate:
-        found, t, ul, vl, unique = _solve(T, candidate, q, tol, t_best, cell, rect)
-    return found, t, ul, vl, unique
+        found, t, ul, vl, unique, proven = _solve(T, candidate, q, tol, t_best, cell, rect)
+    return found, t, ul, vl, unique, proven
 
 
 def _solve(T, candidate, q, tol, t_best, cell, rect):
@@ -519,7 +570,7 @@ def _solve(T, candidate, q, tol, t_best, cell, rect):
     # The first steps run on every lane; the rest only while some lane still moves.
     for _ in range(NEWTON_FIXED_STEPS):
         u, v, step = _newton_step(qx, qy, u, v)
-    u, v = _newton_finish(T, qx, qy, u, v, step)
+    u, v, step = _newton_finish(T, qx, qy, u, v, step)
 
     # ---- Accept: residual, parameter rectangle (with margins), t range ----
     Fx, Fy, t = _eval_final(qx, qy, q.z, u, v)
@@ -534,9 +585,16 @@ def _solve(T, candidate, q, tol, t_best, cell, rect):
     u_hi = _fmin(u_hi, a_u + side + margin)
     v_lo = _fmax(v_lo, a_v - margin)
     v_hi = _fmin(v_hi, a_v + side + margin)
-    found = candidate & (dr.fma(Fx, Fx, Fy * Fy) <= tol * tol) & \
-        (ul >= u_lo) & (ul <= u_hi) & (vl >= v_lo) & (vl <= v_hi) & (t > 0.0) & (t < t_best)
-    return found, t, ul, vl, unique
+    residual_ok = candidate & (dr.fma(Fx, Fx, Fy * Fy) <= tol * tol)
+    found = residual_ok & (ul >= u_lo) & (ul <= u_hi) & (vl >= v_lo) & (vl <= v_hi) & \
+        (t > 0.0) & (t < t_best)
+    # A settled root (Newton's last step tiny, so the true root is that close): with the
+    # uniqueness test, the ray's line meets the (sub-)leaf there and nowhere else, whatever its
+    # t (a root at t <= 0 is the surface a spawned ray starts from: nothing else is left).
+    root = residual_ok & (step <= NEWTON_SETTLED)
+    proven = root & unique & (ul >= a_u) & (ul <= a_u + side) & (vl >= a_v) & \
+        (vl <= a_v + side)
+    return found, t, ul, vl, unique, proven
 
 
 @dr.syntax
@@ -555,7 +613,7 @@ def _push_children(T, split, leaf, sub, rect, q, tol, entry_t, t_best, stack, st
 
 
 def _push_split(T, leaf, sub, depth, q, tol, entry_t, t_best, stack, stack_sub, sp):
-    lead = MAX_SUB_DEPTH - 1 - depth
+    lead = SUB_CODE_DEPTH - 1 - depth
     su0, sv0 = (sub >> 4) & 0xFF, (sub >> 12) & 0xFF
     halves = [patch_math.split_net(c) for c in (q.x, q.y, q.z)]   # [coord][s][t] -> 16 points
     wide = 2.0 * tol
@@ -581,7 +639,7 @@ def _push_split(T, leaf, sub, depth, q, tol, entry_t, t_best, stack, stack_sub, 
 def _flat(q, dx, dy, dz):
     """Whether the net ``q`` is flat enough for Newton: the leaf bound of
     :func:`~mi_bezier.core.subdivision.leaf_error` (in the ray frame, where it is the same)
-    below :data:`~mi_bezier.exact.build.DEFAULT_LEAF_FLATNESS` times the net's diagonal."""
+    below :data:`~mi_bezier.exact.build.NEWTON_FLATNESS` times the net's diagonal."""
     P = [(q.x[m], q.y[m], q.z[m]) for m in range(16)]
     worst = None
     for i in range(4):
@@ -600,7 +658,7 @@ def _flat(q, dx, dy, dz):
         w = P[0][c] - P[12][c] - P[3][c] + P[15][c]
         twist2 = w * w if twist2 is None else dr.fma(w, w, twist2)
     error = dr.sqrt(worst) + 0.25 * dr.sqrt(twist2)
-    return error <= DEFAULT_LEAF_FLATNESS * dr.sqrt(dr.fma(dx, dx, dr.fma(dy, dy, dz * dz)))
+    return error <= NEWTON_FLATNESS * dr.sqrt(dr.fma(dx, dx, dr.fma(dy, dy, dz * dz)))
 
 
 def _sort4(keys, values):
@@ -615,12 +673,12 @@ def _sort4(keys, values):
 
 def _sub_rect(sub, T):
     """Decode a sub-rectangle code ``depth | su << 4 | sv << 12`` (``su, sv`` in units of
-    ``2**-MAX_SUB_DEPTH``) into a :class:`SubRect` in leaf-local parameters."""
+    ``2**-SUB_CODE_DEPTH``) into a :class:`SubRect` in leaf-local parameters."""
     depth = sub & 0xF
-    unit = 1.0 / (1 << MAX_SUB_DEPTH)
+    unit = 1.0 / (1 << SUB_CODE_DEPTH)
     return SubRect(depth=depth, a_u=T.Float((sub >> 4) & 0xFF) * unit,
                    a_v=T.Float((sub >> 12) & 0xFF) * unit,
-                   side=T.Float(T.UInt32(1) << (MAX_SUB_DEPTH - depth)) * unit)
+                   side=T.Float(T.UInt32(1) << (SUB_CODE_DEPTH - depth)) * unit)
 
 
 def _newton_step(qx, qy, u, v):
@@ -642,13 +700,14 @@ def _newton_step(qx, qy, u, v):
 @dr.syntax
 def _newton_finish(T, qx, qy, u, v, step):
     """The remaining steps up to :data:`NEWTON_STEPS`, per lane until its step is below
-    :data:`NEWTON_CONVERGED` (further steps would move ``(u, v)`` by rounding only)."""
+    :data:`NEWTON_CONVERGED` (further steps would move ``(u, v)`` by rounding only); returns
+    ``(u, v, last step)``."""
     i = T.UInt32(NEWTON_FIXED_STEPS)
     while dr.hint((i < NEWTON_STEPS) & (step > NEWTON_CONVERGED), max_iterations=-1,
                   mode=LOOP_MODE, label="bezier_newton"):
         u, v, step = _newton_step(qx, qy, u, v)
         i += 1
-    return u, v
+    return u, v, step
 
 
 def _unique_root(qx, qy):
@@ -668,17 +727,58 @@ def _unique_root(qx, qy):
             y_lo, y_hi = _fmin(y_lo, y), _fmax(y_hi, y)
         return x_lo, x_hi, y_lo, y_hi
 
+    qx, qy = _precondition(qx, qy)
     ux0, ux1, uy0, uy1 = box([(4 * i + j, 4 * i + 4 + j) for i in range(3) for j in range(4)])
     vx0, vx1, vy0, vy1 = box([(4 * i + j, 4 * i + j + 1) for i in range(4) for j in range(3)])
     unique = _det_one_sign(ux0, ux1, uy0, uy1, vx0, vx1, vy0, vy1)
     return _unique_fallback(qx, qy, unique)
 
 
+def _precondition(qx, qy):
+    """The projected net mapped by ``Y``, the adjugate of the leaf's mean Jacobian (its
+    corner differences), scaled to unit size: ``Y F`` has the same roots as ``F`` and, where
+    ``Y`` is regular, ``det(Y A, Y B) = det(Y) det(A, B)`` has one sign exactly where
+    ``det(A, B)`` has. The derivative boxes of ``Y F`` are tight around the axes (a curved leaf's
+    boxes in the ray frame are wide when its derivatives point along a diagonal), so the
+    uniqueness test succeeds on more leaves. Where the mean Jacobian is nearly singular (a leaf
+    seen edge-on), ``Y`` is the identity."""
+    eux, euy = (qx[12] - qx[0]) + (qx[15] - qx[3]), (qy[12] - qy[0]) + (qy[15] - qy[3])
+    evx, evy = (qx[3] - qx[0]) + (qx[15] - qx[12]), (qy[3] - qy[0]) + (qy[15] - qy[12])
+    det = eux * evy - euy * evx
+    norm_u, norm_v = dr.fma(eux, eux, euy * euy), dr.fma(evx, evx, evy * evy)
+    regular = det * det > 1e-6 * norm_u * norm_v
+    # Adjugate rows (evy, -evx), (-euy, eux) over |e_u| |e_v|: entries of size ~1.
+    s = dr.select(regular, dr.rsqrt(norm_u * norm_v), 0.0)
+    y00 = dr.select(regular, evy * s, 1.0)
+    y01 = dr.select(regular, -evx * s, 0.0)
+    y10 = dr.select(regular, -euy * s, 0.0)
+    y11 = dr.select(regular, eux * s, 1.0)
+    px = [dr.fma(y00, x, y01 * y) for x, y in zip(qx, qy)]
+    py = [dr.fma(y10, x, y11 * y) for x, y in zip(qx, qy)]
+    return px, py
+
+
 @dr.syntax
 def _unique_fallback(qx, qy, unique):
-    if ~unique:
+    if ~unique & _collapsed_edge(qx, qy):
         unique = _unique_root_pole(qx, qy)
     return unique
+
+
+def _same(qx, qy, ids):
+    """Whether the points ``ids`` of the net coincide (exactly: de Casteljau keeps a
+    collapsed edge collapsed)."""
+    ok = (qx[ids[0]] == qx[ids[1]]) & (qy[ids[0]] == qy[ids[1]])
+    for k in ids[2:]:
+        ok &= (qx[ids[0]] == qx[k]) & (qy[ids[0]] == qy[k])
+    return ok
+
+
+def _collapsed_edge(qx, qy):
+    """Whether an edge of the net is collapsed to a point (where :func:`_unique_root_pole`
+    can succeed; elsewhere it repeats the plain test)."""
+    return (_same(qx, qy, [0, 1, 2, 3]) | _same(qx, qy, [12, 13, 14, 15]) |
+            _same(qx, qy, [0, 4, 8, 12]) | _same(qx, qy, [3, 7, 11, 15]))
 
 
 def _det_one_sign(ux0, ux1, uy0, uy1, vx0, vx1, vy0, vy1):
@@ -713,12 +813,6 @@ def _unique_root_pole(qx, qy):
             y_lo, y_hi = _fmin(y_lo, y), _fmax(y_hi, y)
         return x_lo, x_hi, y_lo, y_hi
 
-    def same(ids):
-        ok = (qx[ids[0]] == qx[ids[1]]) & (qy[ids[0]] == qy[ids[1]])
-        for k in ids[2:]:
-            ok &= (qx[ids[0]] == qx[k]) & (qy[ids[0]] == qy[k])
-        return ok
-
     # Differences along u (i -> i + 1) by column j, and along v (j -> j + 1) by row i.
     dux = [[qx[4 * i + 4 + j] - qx[4 * i + j] for i in range(3)] for j in range(4)]
     duy = [[qy[4 * i + 4 + j] - qy[4 * i + j] for i in range(3)] for j in range(4)]
@@ -744,10 +838,10 @@ def _unique_root_pole(qx, qy):
         lines_y[3] = [dr.select(hi_edge, a, b) for a, b in zip(dy[0], dy[3])]
         return ([x for line in lines_x for x in line], [y for line in lines_y for y in line])
 
-    u0 = same([0, 1, 2, 3])            # row u = 0 collapsed
-    u1 = same([12, 13, 14, 15])        # row u = 1
-    v0 = same([0, 4, 8, 12])           # column v = 0
-    v1 = same([3, 7, 11, 15])          # column v = 1
+    u0 = _same(qx, qy, [0, 1, 2, 3])            # row u = 0 collapsed
+    u1 = _same(qx, qy, [12, 13, 14, 15])        # row u = 1
+    v0 = _same(qx, qy, [0, 4, 8, 12])           # column v = 0
+    v1 = _same(qx, qy, [3, 7, 11, 15])          # column v = 1
     # F_v carries the factor of a collapsed row (u0 first: where both rows collapse, the
     # other's zero differences stay in the box and the test fails, which is safe).
     ux0, ux1, uy0, uy1 = box(*weighted(dux, duy, v0, v1 & ~v0))
