@@ -11,9 +11,9 @@ For each target of the exact backend, in one process on the same machine:
 - build: exact build time vs tessellation time (warm), per model;
 - rendering: ``exact_path`` vs ``path`` on ``scenes/teapot.xml`` and ``scenes/showcase.xml``.
 
-The exact rows are given for the default tree and a finer one (``--fine``, its
-``leaf_flatness``; default ``NEWTON_FLATNESS``, the flatness at which leaves need no per-ray
-splitting).
+The exact rows are given for the default tree (the build picks fine leaves,
+``NEWTON_FLATNESS`` or ``--fine``, where their tree is small, else ``COARSE_FLATNESS``) and for
+the other of the two criteria.
 
 Times are medians of warm runs. Usage::
 
@@ -31,7 +31,7 @@ import numpy as np
 
 from mi_bezier import load_bpt, models
 from mi_bezier.exact import ExactIntersector
-from mi_bezier.exact.build import DEFAULT_LEAF_FLATNESS, NEWTON_FLATNESS
+from mi_bezier.exact.build import COARSE_FLATNESS, NEWTON_FLATNESS
 from mi_bezier.mesh.tessellation import default_max_error, tessellate
 from mi_bezier.plugin.shape import plain_mesh
 
@@ -79,15 +79,19 @@ def shadow_rays(exact, ray, light, seed=0):
 
 def model_row(name, cp, rays, runs, fine_flatness, light=None):
     """Throughput, memory, build and shadow-ray ratios of one model, for the default tree and
-    a finer one (``leaf_flatness = fine_flatness``)."""
+    the other criterion (``fine_flatness`` or ``COARSE_FLATNESS``)."""
     t_tess = seconds(lambda: tessellate(cp, default_max_error(cp)), runs)
-    trees = [("default", DEFAULT_LEAF_FLATNESS), ("fine", fine_flatness)]
+    # The default tree (its criterion chosen by the build), and the other criterion.
+    chosen = ExactIntersector(cp).tree.leaf_flatness
+    trees = [("default", None),
+             ("other", COARSE_FLATNESS if chosen == fine_flatness else fine_flatness)]
     t_build = [seconds(lambda: ExactIntersector(cp, leaf_flatness=f), runs) for _, f in trees]
     tess = tessellate(cp, default_max_error(cp))
     exact = [ExactIntersector(cp, leaf_flatness=f) for _, f in trees]
     scene = mi.load_dict({"type": "scene", "m": plain_mesh(tess, "m")})
     out = dict(name=name, patches=len(cp), triangles=tess.faces.shape[0],
                leaves=[X.leaf_count for X in exact],
+               flatness=[X.tree.leaf_flatness for X in exact],
                memory=[X.memory_bytes / mesh_bytes(tess) for X in exact],
                build=[t / t_tess for t in t_build], t_build=t_build, t_tess=t_tess, rays={},
                shadow={})
@@ -120,7 +124,7 @@ def model_row(name, cp, rays, runs, fine_flatness, light=None):
 def print_rows(rows, fine_flatness):
     """The scorecard table: per model and ray set, each tree's ratio to Embree."""
     print(f"{'model':<14} {'patches':>8} {'triangles':>10} {'rays':<17} {'embree Mr/s':>11} "
-          f"{'default Mr/s':>12} {'ratio':>6} {'(cpu)':>6} {'fine Mr/s':>11} {'ratio':>6} "
+          f"{'default Mr/s':>12} {'ratio':>6} {'(cpu)':>6} {'other Mr/s':>11} {'ratio':>6} "
           f"{'(cpu)':>6}")
     for r in rows:
         for kind, table in (("", r["rays"]), ("shadow ", r["shadow"])):
@@ -129,15 +133,16 @@ def print_rows(rows, fine_flatness):
                       f"{kind + label:<17} {m:>11.2f} {e_default:>12.2f} {e_default / m:>6.2f} "
                       f"{c_default:>6.2f} {e_fine:>11.2f} {e_fine / m:>6.2f} "
                       f"{c_fine:>6.2f}")
-    print(f"\nMemory and build (exact / mesh), default tree (leaf_flatness "
-          f"{DEFAULT_LEAF_FLATNESS}) and fine tree ({fine_flatness}); targets: memory <= 0.1, "
-          "build <= 0.2")
-    print(f"{'model':<14} {'leaves':>9} {'memory':>7} {'build':>6} | {'leaves':>9} {'memory':>7} "
-          f"{'build':>6}")
+    print("\nMemory and build (exact / mesh) of the default tree (its leaf_flatness chosen by "
+          f"the build: {fine_flatness} where the fine tree is small, else {COARSE_FLATNESS}) and "
+          "of the other criterion; targets: memory <= 0.1, build <= 0.2")
+    print(f"{'model':<14} {'flatness':>8} {'leaves':>9} {'memory':>7} {'build':>6} | "
+          f"{'flatness':>8} {'leaves':>9} {'memory':>7} {'build':>6}")
     for r in rows:
         print(f"{r['name']:<14} " + " | ".join(
-            f"{r['leaves'][k]:>9} {r['memory'][k]:>7.3f} {r['build'][k]:>6.2f}" for k in (0, 1)))
-    print("build: exact build s (default, fine) / tessellation s = "
+            f"{r['flatness'][k]:>8} {r['leaves'][k]:>9} {r['memory'][k]:>7.3f} "
+            f"{r['build'][k]:>6.2f}" for k in (0, 1)))
+    print("build: exact build s (default, other) / tessellation s = "
           + ", ".join(f"{r['name']} {r['t_build'][0]:.2f}, {r['t_build'][1]:.2f} / "
                       f"{r['t_tess']:.2f}" for r in rows))
 

@@ -22,17 +22,17 @@ import reference  # noqa: E402
 
 from mi_bezier import load_bpt  # noqa: E402
 from mi_bezier.exact import ExactIntersector  # noqa: E402
-from mi_bezier.exact.build import DEFAULT_LEAF_FLATNESS, NEWTON_FLATNESS  # noqa: E402
+from mi_bezier.exact.build import COARSE_FLATNESS, NEWTON_FLATNESS  # noqa: E402
 from mi_bezier.mesh.tessellation import tessellate
 from mi_bezier.plugin.shape import plain_mesh
 
 TEAPOT = "/work/shared/data/teapot.bpt"
-#: The accuracy tests run on a fine tree (leaves Newton solves as they are), on the default
-#: (coarse) tree and on a coarser one (curved leaves, which the kernel solves directly where
-#: it can prove the root and splits per ray where it cannot): the default 0.2 (four leaves
-#: per patch of the tori grid, ~45° each) and 0.4 (one per patch, ~90°).
-FLATNESS = pytest.mark.parametrize("leaf_flatness", [NEWTON_FLATNESS, DEFAULT_LEAF_FLATNESS, 0.4],
-                                   ids=["fine", "default", "coarsest"])
+#: The accuracy tests run on a fine tree (leaves Newton solves as they are) and on coarse ones
+#: (curved leaves, which the kernel solves directly where it can prove the root and splits per
+#: ray where it cannot): 0.2 (four leaves per patch of the tori grid, ~45° each; the default
+#: for large models) and 0.4 (one per patch, ~90°).
+FLATNESS = pytest.mark.parametrize("leaf_flatness", [NEWTON_FLATNESS, COARSE_FLATNESS, 0.4],
+                                   ids=["fine", "coarse", "coarsest"])
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -48,12 +48,16 @@ from ..core.subdivision import (UV_BITS, UV_SCALE, array_module, backend_array, 
 #: two-triangle start: a ray hits such a leaf at most once unless it grazes it. The kernel
 #: sizes its residual tolerance and its per-ray splitting on this leaf size.
 NEWTON_FLATNESS = 0.05
-#: The default leaf criterion (a coarse tree, about 45° per leaf): the kernel solves such a
-#: leaf directly where it can prove the root and splits it per ray where it cannot
-#: (silhouettes, folds). Against ``NEWTON_FLATNESS`` leaves it keeps 1/11 of the memory and
-#: builds about 10x faster, and traces 0.80-0.86x as fast on curved models
-#: (``benchmarks/bench_exact.py``).
-DEFAULT_LEAF_FLATNESS = 0.2
+#: The coarse leaf criterion (about 45° per leaf): the kernel solves such a leaf directly
+#: where it can prove the root and splits it per ray where it cannot (silhouettes, folds).
+#: Against ``NEWTON_FLATNESS`` leaves it keeps about 1/11 of the memory and builds about 10x
+#: faster, and traces 0.73-0.86x as fast on curved models (``benchmarks/bench_exact.py``).
+COARSE_FLATNESS = 0.2
+#: The default (``leaf_flatness=None``) builds ``NEWTON_FLATNESS`` leaves when their tree is
+#: estimated to fit in this many bytes (the speed of fine leaves where memory is no concern:
+#: the teapot's fine tree is 0.7 MB), else ``COARSE_FLATNESS`` leaves (a grid of 10k tori:
+#: 6.5 MB instead of 75 MB).
+FINE_TREE_BUDGET = 32 << 20
 #: Deepest subdivision level of the leaves.
 DEFAULT_MAX_DEPTH = 10
 #: Deepest split of a leaf, during traversal, where the ray may meet it more than once (at
@@ -101,6 +105,10 @@ class Tree:
         root: index of the root node.
         stack_size: entries of the per-lane traversal stack.
         leaf_flatness: the leaf criterion the tree was built with.
+        curvature: the largest flatness measure (leaf error over diagonal) of a leaf the
+            criterion accepted (leaves forced at the depth limit aside): at most
+            ``leaf_flatness``, and what the kernel sizes its per-ray refinement on (a coarse
+            criterion on flat patches, a terrain say, gives leaves Newton solves as they are).
     """
 
     node_q: np.ndarray = field(repr=False)
@@ -111,7 +119,8 @@ class Tree:
     patch_scale: np.ndarray = field(repr=False)
     root: int = 0
     stack_size: int = 0
-    leaf_flatness: float = DEFAULT_LEAF_FLATNESS
+    leaf_flatness: float = NEWTON_FLATNESS
+    curvature: float = NEWTON_FLATNESS
 
     @property
     def leaf_count(self) -> int:
@@ -145,13 +154,26 @@ class Tree:
 def leaf_accept(leaf_flatness):
     """The exact leaf test for :func:`~mi_bezier.core.subdivision.subdivide_leaves`: a leaf
     when :func:`~mi_bezier.core.subdivision.leaf_error` is at most ``leaf_flatness`` times the
-    sub-patch's bounding-box diagonal, or the diagonal is zero."""
+    sub-patch's bounding-box diagonal, or the diagonal is zero. The test's ``curvature``
+    attribute is the largest such ratio it has accepted so far."""
     flatness = float(leaf_flatness)
 
     def accept(error, lo, hi, depth):
         extent = hi - lo
         diag = np.sqrt(np.einsum("kc,kc->k", extent, extent))
-        return (error / np.maximum(diag, 1e-300) <= flatness) | (diag == 0.0)
+        ratio = error / np.maximum(diag, 1e-300)
+        leaf = (ratio <= flatness) | (diag == 0.0)
+        accepted = ratio[leaf & (diag > 0.0)]
+        if accepted.size:
+            accept.curvature = max(accept.curvature, float(accepted.max()))
+            # The measure halves per split (error ~ size², diagonal ~ size): leaves of a
+            # NEWTON_FLATNESS tree below this one.
+            levels = np.ceil(np.log2(np.maximum(accepted, NEWTON_FLATNESS) / NEWTON_FLATNESS))
+            accept.fine_leaves += float(np.sum(4.0 ** levels))
+        accept.fine_leaves += float(np.count_nonzero(leaf)) - accepted.size
+        return leaf
+    accept.curvature = 0.0
+    accept.fine_leaves = 0.0
     return accept
 
 
@@ -167,13 +189,16 @@ def _pad_boxes(lo, hi):
     return lo32, hi32
 
 
-def build_tree(control_points, leaf_flatness: float = DEFAULT_LEAF_FLATNESS,
+def build_tree(control_points, leaf_flatness: float | None = None,
                max_depth: int = DEFAULT_MAX_DEPTH) -> Tree:
     """Subdivide the patches into flat leaves and lay them out in a 4-wide box tree.
 
     Args:
         control_points: ``(N, 4, 4, 3)`` float64 world-space control points.
-        leaf_flatness: the leaf criterion, see :data:`DEFAULT_LEAF_FLATNESS` (positive).
+        leaf_flatness: the leaf criterion (positive; :data:`NEWTON_FLATNESS`,
+            :data:`COARSE_FLATNESS`), or ``None``: coarse leaves, or fine ones where their tree
+            is estimated to fit in :data:`FINE_TREE_BUDGET` (the estimate is the coarse
+            build's, so a fine build follows a cheap coarse one).
         max_depth: deepest subdivision level (at most
             :data:`~mi_bezier.core.subdivision.MAX_DEPTH`, deeper asks are capped there).
 
@@ -185,13 +210,25 @@ def build_tree(control_points, leaf_flatness: float = DEFAULT_LEAF_FLATNESS,
             references can address.
     """
     cp = patches.validate(control_points, copy=False)
+    if leaf_flatness is None:
+        coarse, fine_leaves = _build_tree(cp, COARSE_FLATNESS, max_depth)
+        per_leaf = coarse.memory_bytes / max(coarse.leaf_count, 1)
+        if coarse.curvature > NEWTON_FLATNESS and fine_leaves * per_leaf <= FINE_TREE_BUDGET:
+            return _build_tree(cp, NEWTON_FLATNESS, max_depth)[0]
+        return coarse
+    return _build_tree(cp, leaf_flatness, max_depth)[0]
+
+
+def _build_tree(cp, leaf_flatness, max_depth):
+    """:func:`build_tree` with a given criterion; also returns the estimated leaf count of a
+    :data:`NEWTON_FLATNESS` tree of the same patches."""
     leaf_flatness = float(leaf_flatness)
     if not (leaf_flatness > 0.0 and np.isfinite(leaf_flatness)):
         raise ValueError(f"leaf_flatness must be a positive number, got {leaf_flatness}")
     if int(max_depth) != max_depth or int(max_depth) < 0:
         raise ValueError(f"max_depth must be a non-negative integer, got {max_depth}")
-    leaves = subdivide_leaves(cp, leaf_accept(leaf_flatness), with_bounds=True,
-                              max_depth=int(max_depth))
+    accept = leaf_accept(leaf_flatness)
+    leaves = subdivide_leaves(cp, accept, with_bounds=True, max_depth=int(max_depth))
     N, L = cp.shape[0], leaves.count
     inner_count = (L - N) // 3              # a complete quadtree: 3 more leaves per split
     if 3 * inner_count != L - N:
@@ -227,11 +264,12 @@ def build_tree(control_points, leaf_flatness: float = DEFAULT_LEAF_FLATNESS,
     # many levels of inner nodes as its deepest leaf's depth.
     levels = top_levels + int(leaves.patch_depth.max()) + 1
     stack_size = 3 * levels + 4 * MAX_SUB_DEPTH + 4
-    return Tree(node_q=node_q, leaf_header=leaf_header, leaf_obb=leaf_obb,
+    tree = Tree(node_q=node_q, leaf_header=leaf_header, leaf_obb=leaf_obb,
                 leaf_patch=leaf_patch, patch_cp=patches.flat_buffer(cp),
                 patch_scale=patch_math.normal_scale(cp).astype(np.float32),
                 root=int(inner_count), stack_size=int(stack_size),
-                leaf_flatness=leaf_flatness)
+                leaf_flatness=leaf_flatness, curvature=min(accept.curvature, leaf_flatness))
+    return tree, accept.fine_leaves
 
 
 def _runs(leaves):

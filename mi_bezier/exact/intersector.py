@@ -11,7 +11,7 @@ from __future__ import annotations
 import drjit as dr
 
 from ..core import patches
-from .build import DEFAULT_LEAF_FLATNESS, DEFAULT_MAX_DEPTH, build_tree
+from .build import DEFAULT_MAX_DEPTH, build_tree
 from .kernel import Buffers, trace
 
 
@@ -23,7 +23,8 @@ class ExactIntersector:
 
     Args:
         control_points: ``(N, 4, 4, 3)`` world-space control points ``P[i][j]``.
-        leaf_flatness: leaf criterion, see :data:`~mi_bezier.exact.build.DEFAULT_LEAF_FLATNESS`.
+        leaf_flatness: leaf criterion, or ``None`` for the default choice (see
+            :func:`~mi_bezier.exact.build.build_tree`).
         max_depth: deepest subdivision level.
 
     Attributes:
@@ -32,7 +33,7 @@ class ExactIntersector:
         bbox_min, bbox_max: ``(3,)`` float64 bounds of all control points.
     """
 
-    def __init__(self, control_points, leaf_flatness: float = DEFAULT_LEAF_FLATNESS,
+    def __init__(self, control_points, leaf_flatness: float | None = None,
                  max_depth: int = DEFAULT_MAX_DEPTH):
         self.control_points = patches.validate(control_points)
         self.tree = build_tree(self.control_points, leaf_flatness, max_depth)

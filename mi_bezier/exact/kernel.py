@@ -142,19 +142,21 @@ class Buffers:
         self.root = tree.root
         #: How deep a leaf may be split during traversal: the tree's
         #: :data:`~mi_bezier.exact.build.MAX_SUB_DEPTH`, one level deeper for each doubling of
-        #: ``leaf_flatness`` over the default (leaves grow like the flatness), so the smallest
-        #: sub-leaves are as small as the default tree's and nearest roots at grazing rays and
-        #: folds are resolved as finely; the stack grows by the pushes of the extra levels.
-        extra = max(0, int(np.ceil(np.log2(tree.leaf_flatness / NEWTON_FLATNESS) - 1e-9)))
+        #: its leaves' ``curvature`` over ``NEWTON_FLATNESS`` (leaves grow like the flatness),
+        #: so the smallest sub-leaves are as small as a ``NEWTON_FLATNESS`` tree's and nearest
+        #: roots at grazing rays and folds are resolved as finely; the stack grows by the
+        #: pushes of the extra levels.
+        extra = int(np.ceil(np.log2(max(tree.curvature, NEWTON_FLATNESS) / NEWTON_FLATNESS)
+                            - 1e-9))
         self.max_sub_depth = min(SUB_CODE_DEPTH, MAX_SUB_DEPTH + extra)
         self.stack_size = tree.stack_size + 4 * (self.max_sub_depth - MAX_SUB_DEPTH)
         #: Whether leaves may be too curved for Newton (a coarse tree), refined per ray.
-        self.refine = tree.leaf_flatness > NEWTON_FLATNESS
+        self.refine = tree.curvature > NEWTON_FLATNESS
         #: The largest (sub-)leaf side, in leaf units, that the residual tolerance grows with:
-        #: a coarse tree's leaves are about ``leaf_flatness / NEWTON_FLATNESS`` times
-        #: the default's (flatness grows like size), and its roots are accepted within the
-        #: tolerance of a default-sized leaf, so a near miss is no likelier to count as a hit.
-        self.tolerance_side = min(1.0, NEWTON_FLATNESS / tree.leaf_flatness)
+        #: a coarse tree's leaves are about ``curvature / NEWTON_FLATNESS`` times those of
+        #: a ``NEWTON_FLATNESS`` tree (flatness grows like size), and its roots are accepted
+        #: within the tolerance of such a leaf, so a near miss is no likelier to count as a hit.
+        self.tolerance_side = min(1.0, NEWTON_FLATNESS / max(tree.curvature, 1e-30))
 
 
 def _aligned(array):
