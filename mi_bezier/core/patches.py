@@ -201,24 +201,19 @@ def gather(Array3, buffer, patch_index, active=True, to_world=None):
     Returns:
         A list of 16 ``Array3``, ``P[4*i + j]``.
     """
-    Float = type(buffer)
-    base = patch_index * FLOATS_PER_PATCH
-    points = []
-    for k in range(16):
-        x, y, z = (dr.gather(Float, buffer, base + (3 * k + c), active) for c in range(3))
-        if to_world is not None:
-            M = np.asarray(to_world, dtype=np.float64)
-            x, y, z = (dr.fma(float(M[r, 0]), x, dr.fma(float(M[r, 1]), y,
-                                                       float(M[r, 2]) * z)) + float(M[r, 3])
-                       for r in range(3))
-        points.append(Array3(x, y, z))
-    return points
+    points = gather_packets(Array3, buffer, patch_index, 16, active)
+    if to_world is None:
+        return points
+    M = np.asarray(to_world, dtype=np.float64)
+    return [Array3(*(dr.fma(float(M[r, 0]), p.x, dr.fma(float(M[r, 1]), p.y,
+                                                         float(M[r, 2]) * p.z))
+                     + float(M[r, 3]) for r in range(3))) for p in points]
 
 
 def gather_packets(Array3, buffer, index, count=16, active=True):
     """``count`` consecutive three-vectors per lane, starting at ``count * index``, read from a
-    flat buffer as packets of four contiguous numbers: :func:`gather`'s control points for
-    ``count = 16`` (48 numbers a patch: 12 packets), the same values without ``to_world``.
+    flat buffer as packets of four contiguous numbers (:func:`gather` reads a patch's 48
+    numbers as 12 packets).
 
     Dr.Jit lowers a gather of a four-vector to vector loads, several times cheaper than one
     gather per number (measured: 5x for the tessellation's vertex kernel). ``3 * count`` must

@@ -640,7 +640,7 @@ def _evaluate(buffer, patch, U, V, scale, curves, curve, T):
     """
     backend = array_module()
     Float, Array3 = type(buffer), backend.Array3f64
-    P = patches.gather_packets(Array3, buffer, patch)
+    P = patches.gather(Array3, buffer, patch)
     u, v = Float(U) * (1.0 / UV_SCALE), Float(V) * (1.0 / UV_SCALE)
     S, S_u, S_v = patch_math.evaluate(P, u, v)
     n, degenerate = patch_math.regular_normal(S_u, S_v, dr.gather(Float, scale, patch))
@@ -659,7 +659,7 @@ def _pole_normals(buffer, patch, U, V, scale):
     V)`` (the few lanes :func:`_evaluate` marks)."""
     backend = array_module()
     Float = type(buffer)
-    P = patches.gather_packets(backend.Array3f64, buffer, patch)
+    P = patches.gather(backend.Array3f64, buffer, patch)
     u, v = Float(U) * (1.0 / UV_SCALE), Float(V) * (1.0 / UV_SCALE)
     _, _, _, n = patches.surface(P, u, v, dr.gather(Float, scale, patch))
     return backend.Array3f(n)
