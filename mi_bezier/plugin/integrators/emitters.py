@@ -26,21 +26,21 @@ import mitsuba as mi
 import numpy as np
 
 from ...core import patch as patch_math
+from ...core import patches
 from .. import records
 
 #: Parameter cells per side of each patch in the sampling table.
 GRID = 8
 #: Gauss-Legendre nodes (on ``[0, 1]``) of the 2×2 rule that estimates a cell's area.
 _GAUSS = (0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0))
-#: Patches per chunk of the table's float64 evaluation (bounded temporary memory).
-_CHUNK = 1 << 14
 
 
 def cell_areas(control_points, grid: int = GRID) -> np.ndarray:
     """Estimated world-space area of every parameter cell of every patch.
 
     Args:
-        control_points: ``(N, 4, 4, 3)`` world-space control points.
+        control_points: ``(N, 4, 4, 3)`` world-space control points, or a
+            :class:`~mi_bezier.core.patches.ControlPoints` (read in its float64 chunks).
         grid: cells per side.
 
     Returns:
@@ -52,8 +52,7 @@ def cell_areas(control_points, grid: int = GRID) -> np.ndarray:
     B = np.stack(patch_math.bernstein(nodes), axis=1)             # (2 grid, 4)
     dB = np.stack(patch_math.bernstein_derivative(nodes), axis=1)
     out = []
-    for start in range(0, control_points.shape[0], _CHUNK):
-        P = np.asarray(control_points[start:start + _CHUNK], dtype=np.float64)
+    for _, _, P in patches.source(control_points).chunks():
         S_u = np.einsum("ai,bj,nijc->nabc", dB, B, P)
         S_v = np.einsum("ai,bj,nijc->nabc", B, dB, P)
         J = np.linalg.norm(np.cross(S_u, S_v), axis=-1)            # (n, 2 grid, 2 grid)
@@ -71,7 +70,7 @@ class _Emitter:
         self.pointer = mi.EmitterPtr(self.emitter)
         self.shape_pointer = mi.ShapePtr(shape)
         self.index = mi.UInt32(scene_index)
-        areas = cell_areas(shape.control_points_world).reshape(-1)
+        areas = cell_areas(shape.patch_source()).reshape(-1)
         total = float(areas.sum())
         if not total > 0.0:
             raise ValueError(f"{shape.id() or 'bezier shape'}: an area emitter needs a "
