@@ -206,8 +206,12 @@ class BezierShapeBase:
             return _tensor(parse_bpt(props["bpt"], f"{self._where}, parameter 'bpt'"))
         value = props["control_points"]
         if isinstance(value, mi.TensorXf) and dr.type_v(value) == dr.VarType.Float32:
-            checked = patches.source(dr.detach(value), self._where)
-            return mi.TensorXf(value.array, shape=checked.shape)
+            # Shared, not copied; checked by _view_parameter (a flat tensor of 48 N numbers
+            # is N patches).
+            shape = tuple(value.shape)
+            if len(shape) == 1 and shape[0] % patches.FLOATS_PER_PATCH == 0:
+                shape = (shape[0] // patches.FLOATS_PER_PATCH, 4, 4, 3)
+            return mi.TensorXf(value.array, shape=shape)
         return _tensor(patches.validate(value, self._where, copy=False))
 
     # ---- Control points ----
@@ -223,17 +227,17 @@ class BezierShapeBase:
         world space (``to_world`` applied per chunk) or object space. It views the values of
         the last load or ``params.update()`` (an update makes a new view; this one keeps its
         values)."""
-        view, owner = self._numpy_view
-        return patches.ControlPoints(view, self._to_world if world else None, owner=owner)
+        return patches.ControlPoints(self._checked.array, self._to_world if world else None,
+                                     owner=self._checked.owner)
 
     def _view_parameter(self):
-        """Make the numpy view of the (evaluated) parameter that :meth:`patch_source` reads.
+        """Check the (evaluated) parameter (shape, finite values) and make the numpy view of
+        it that :meth:`patch_source` reads.
 
         It is made at loading and at updates, never inside a symbolic loop: Dr.Jit's loops
         capture the shape's parameter as a symbolic variable while they are recorded (it
         cannot be read then), and the exact backend may first be needed there."""
-        flat = dr.detach(self._control_points_param).array
-        self._numpy_view = (flat.numpy().reshape(self._patch_shape), flat)
+        self._checked = patches.source(dr.detach(self._control_points_param), self._where)
 
     @property
     def control_points(self) -> np.ndarray:
@@ -403,8 +407,7 @@ class BezierShapeBase:
             raise ValueError(f"{self._where}: control_points must keep the shape "
                              f"{self._patch_shape}")
         dr.eval(value)  # once: every read below views the evaluated float32 values
-        patches.source(dr.detach(value), self._where)  # checked (finite), not copied
-        self._view_parameter()
+        self._view_parameter()  # checked (finite), not copied
         self._exact = None  # rebuilt at the next exact query
         self._set_normal_scale()
         self.generation += 1
