@@ -199,6 +199,26 @@ class Leaves:
         """``(D + 1,)`` int64: the number of leaves at each depth."""
         return np.bincount(self.depth, minlength=1)
 
+    def runs(self, max_leaves: int, max_patches: int | None = None):
+        """Runs of whole patches for work in bounded memory: the subdivision's own runs
+        (:attr:`patch_offsets`, :attr:`leaf_offsets`), joined while they stay within
+        ``max_leaves`` leaves (and ``max_patches`` patches).
+
+        Yields:
+            ``(first_patch, last_patch, leaf_slice)``.
+        """
+        offsets, patch_offsets = self.leaf_offsets, self.patch_offsets
+        k = 0
+        while k < offsets.size - 1:
+            stop = k + 1
+            while stop < offsets.size - 1 and offsets[stop + 1] - offsets[k] <= max_leaves \
+                    and (max_patches is None
+                         or patch_offsets[stop + 1] - patch_offsets[k] <= max_patches):
+                stop += 1
+            yield (int(patch_offsets[k]), int(patch_offsets[stop]),
+                   slice(int(offsets[k]), int(offsets[stop])))
+            k = stop
+
 
 def subdivide_leaves(control_points, accept, with_bounds: bool = False,
                      max_depth: int = MAX_DEPTH, batch_nodes: int = BATCH_NODES,

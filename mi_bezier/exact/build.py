@@ -247,7 +247,7 @@ def _build_tree(cp, leaf_flatness, max_depth):
                leaf_obb=leaf_obb.reshape(-1, 12), leaf_patch=leaf_patch,
                root_ref=root_ref, root_lo=root_lo, root_hi=root_hi)
     first_node = 0
-    for first_patch, last_patch, sl in _runs(leaves):
+    for first_patch, last_patch, sl in leaves.runs(RUN_LEAVES):
         first_node = _build_run(cp, leaves, first_patch, last_patch, sl, first_node, out)
     if first_node != inner_count:
         raise ValueError("the subdivision's leaves do not tile the patches")
@@ -270,21 +270,6 @@ def _build_tree(cp, leaf_flatness, max_depth):
                 root=int(inner_count), stack_size=int(stack_size),
                 leaf_flatness=leaf_flatness, curvature=min(accept.curvature, leaf_flatness))
     return tree, accept.fine_leaves
-
-
-def _runs(leaves):
-    """``(first_patch, last_patch, leaf slice)`` of runs of whole patches with about
-    :data:`RUN_LEAVES` leaves each (the subdivision's own runs, joined while they stay
-    small)."""
-    offsets, patch_offsets = leaves.leaf_offsets, leaves.patch_offsets
-    k = 0
-    while k < offsets.size - 1:
-        stop = k + 1
-        while stop < offsets.size - 1 and offsets[stop + 1] - offsets[k] <= RUN_LEAVES:
-            stop += 1
-        yield (int(patch_offsets[k]), int(patch_offsets[stop]),
-               slice(int(offsets[k]), int(offsets[stop])))
-        k = stop
 
 
 def _patch_boxes(cp):

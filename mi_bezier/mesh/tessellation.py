@@ -187,17 +187,19 @@ def tessellate(control_points, max_error: float | None = None, screen=None) -> T
         leaves = subdivide_leaves(cp, accept, with_bounds)
         edges = grouping.result()
         breakpoints = SharedBreakpoints(edges, pool.map(
-            lambda sl: _boundary_breakpoints(leaves, sl), _runs(leaves)))
+            lambda run: _boundary_breakpoints(leaves, run[2]), _runs(leaves)))
         # Runs are triangulated on the pool, a few ahead. Their vertex kernels are launched
         # and read back here, in run order (Dr.Jit waits for a kernel on the thread that
         # launched it, and the frozen kernels belong to this thread): a run's results are
         # read while the next run's kernel runs, then finished on the pool.
-        runs, ahead, collected = _runs(leaves, with_patches=True), deque(), deque()
+        runs, ahead, collected = _runs(leaves), deque(), deque()
 
         def submit():
             run = next(runs, None)
             if run is not None:
-                ahead.append(pool.submit(_triangulate, cp, leaves, *run, edges, breakpoints))
+                first, last, sl = run
+                ahead.append(pool.submit(_triangulate, cp, leaves, sl, first, last, edges,
+                                         breakpoints))
         for _ in range(TOPOLOGY_WORKERS):
             submit()
         pending = None
@@ -245,20 +247,10 @@ def bound_holds(tessellation: Tessellation, control_points) -> bool:
 
 # ---- Runs of patches ----
 
-def _runs(leaves, with_patches=False):
-    """Slices of about :data:`RUN_LEAVES` leaves covering whole patches (the subdivision's own
-    runs, joined while they stay within :data:`RUN_LEAVES` leaves and :data:`RUN_PATCHES`
-    patches)."""
-    offsets, patch_offsets = leaves.leaf_offsets, leaves.patch_offsets
-    k = 0
-    while k < offsets.size - 1:
-        stop = k + 1
-        while stop < offsets.size - 1 and offsets[stop + 1] - offsets[k] <= RUN_LEAVES \
-                and patch_offsets[stop + 1] - patch_offsets[k] <= RUN_PATCHES:
-            stop += 1
-        sl = slice(int(offsets[k]), int(offsets[stop]))
-        yield (sl, int(patch_offsets[k]), int(patch_offsets[stop])) if with_patches else sl
-        k = stop
+def _runs(leaves):
+    """The runs of :meth:`~mi_bezier.core.subdivision.Leaves.runs` the tessellation works in
+    (:data:`RUN_LEAVES`, :data:`RUN_PATCHES`)."""
+    return leaves.runs(RUN_LEAVES, RUN_PATCHES)
 
 
 def _boundary_breakpoints(leaves, sl):
