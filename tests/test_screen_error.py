@@ -65,6 +65,15 @@ def triangle_samples(mesh, cp, rng, per_triangle=4):
     return T, S, patch
 
 
+def film_deviation(mesh, cp, project, near_clip, seed):
+    """Which sampled triangle points (or their surface points) land on the film, and their
+    projected distance from the surface point of the same ``(u, v)`` there, in pixels."""
+    T, S, _ = triangle_samples(mesh, cp, np.random.default_rng(seed))
+    seen = project.on_film(S, near_clip) | project.on_film(T, near_clip)
+    (a, _), (b, _) = project(T), project(S)
+    return seen, np.linalg.norm(a - b, axis=1)[seen]
+
+
 def scene_of_tori():
     """Tori along a line receding from the camera, some beside the frustum, one behind the
     camera (16 patches each)."""
@@ -83,11 +92,7 @@ def test01_perspective_pixel_bound(pixels):
     focal = 0.5 * WIDTH / math.tan(math.radians(fov) / 2)      # fov along x
     screen = ScreenErrorBound.perspective(M, fov, WIDTH, HEIGHT, pixels, world_floor=0.05)
     mesh = tessellate(cp, screen=screen)
-    T, S, _ = triangle_samples(mesh, cp, np.random.default_rng(1))
-    project = Pinhole(M, focal=focal)
-    seen = project.on_film(S, screen.near_clip) | project.on_film(T, screen.near_clip)
-    (a, _), (b, _) = project(T), project(S)
-    deviation = np.linalg.norm(a - b, axis=1)[seen]
+    seen, deviation = film_deviation(mesh, cp, Pinhole(M, focal=focal), screen.near_clip, 1)
     print(f"P = {pixels}: {mesh.faces.shape[0]} triangles, {seen.sum()} of {seen.size} samples "
           f"on the film, largest deviation {deviation.max():.3f} px")
     assert seen.sum() > 10000 and (~seen).sum() > 1000      # partly off screen
@@ -101,11 +106,8 @@ def test02_orthographic_pixel_bound():
     scale = 60.0                                            # pixels per world unit
     screen = ScreenErrorBound.orthographic(M, scale, WIDTH, HEIGHT, 0.5, world_floor=0.02)
     mesh = tessellate(cp, screen=screen)
-    T, S, _ = triangle_samples(mesh, cp, np.random.default_rng(2))
-    project = Pinhole(M, pixels_per_unit=scale)
-    seen = project.on_film(S, screen.near_clip) | project.on_film(T, screen.near_clip)
-    (a, _), (b, _) = project(T), project(S)
-    deviation = np.linalg.norm(a - b, axis=1)[seen]
+    seen, deviation = film_deviation(mesh, cp, Pinhole(M, pixels_per_unit=scale),
+                                     screen.near_clip, 2)
     print(f"{mesh.faces.shape[0]} triangles, {seen.mean():.2f} of the samples on the film, "
           f"largest deviation {deviation.max():.3f} px")
     assert seen.mean() > 0.3 and seen.mean() < 0.9
