@@ -119,8 +119,11 @@ class ControlPoints:
         """``(lo, hi)``: the ``(3,)`` float64 world bounding box of all control points."""
         lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
         for _, _, cp in self.chunks():
-            flat = cp.reshape(-1, 3)
-            lo, hi = np.minimum(lo, flat.min(0)), np.maximum(hi, flat.max(0))
+            # Reduced over patches first, 48 numbers a row: numpy reduces an (M, 3) array's
+            # long axis several times slower.
+            flat = cp.reshape(-1, FLOATS_PER_PATCH)
+            lo = np.minimum(lo, flat.min(0).reshape(16, 3).min(0))
+            hi = np.maximum(hi, flat.max(0).reshape(16, 3).max(0))
         return lo, hi
 
     def _world(self, points):

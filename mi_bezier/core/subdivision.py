@@ -286,12 +286,20 @@ def backend_array(Type, values):
     """
     values = np.ascontiguousarray(values)
     if values.ctypes.data % 64:
-        raw = np.empty(values.nbytes + 64, np.uint8)
-        start = -raw.ctypes.data % 64
-        aligned = raw[start:start + values.nbytes].view(values.dtype).reshape(values.shape)
+        aligned = aligned_empty(values.shape, values.dtype)
         aligned[...] = values
         values = aligned
     return Type(values.reshape(-1))
+
+
+def aligned_empty(shape, dtype) -> np.ndarray:
+    """An uninitialized C-contiguous array at a 64-byte aligned address, which
+    :func:`backend_array` hands to Dr.Jit without a copy."""
+    dtype = np.dtype(dtype)
+    size = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    raw = np.empty(size + 64, np.uint8)
+    start = -raw.ctypes.data % 64
+    return raw[start:start + size].view(dtype).reshape(shape)
 
 
 class _LeafWalk:

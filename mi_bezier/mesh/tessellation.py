@@ -56,8 +56,8 @@ import numpy as np
 from ..core import patch as patch_math
 from ..core import patches
 from ..core.edges import PatchEdges, SharedBreakpoints, edge_uv
-from ..core.subdivision import (MAX_DEPTH, UV_BITS, UV_SCALE, Leaves, array_module,
-                                backend_array, frozen, measure_leaves,
+from ..core.subdivision import (MAX_DEPTH, UV_BITS, UV_SCALE, Leaves, aligned_empty,
+                                array_module, backend_array, frozen, measure_leaves,
                                 subdivide_leaves)
 
 #: Default ``max_error`` relative to the diagonal of the model's bounding box.
@@ -178,13 +178,13 @@ def tessellate(control_points, max_error: float | None = None, screen=None) -> T
         if not (max_error > 0.0 and np.isfinite(max_error)):
             raise ValueError(f"max_error must be a positive number, got {max_error}")
     accept, with_bounds = leaf_test(max_error, screen)
-    mesh = _Assembly()
     threaded = TOPOLOGY_WORKERS > 1 and cp.count >= THREADED_PATCHES
     with ThreadPoolExecutor(TOPOLOGY_WORKERS, thread_name_prefix="mi_bezier-mesh") \
             if threaded else _InlineExecutor() as pool:
         # The edge grouping (numpy) runs while the subdivision (mostly Dr.Jit) does.
         grouping = pool.submit(PatchEdges, cp)
         leaves = subdivide_leaves(cp, accept, with_bounds)
+        mesh = _Assembly(leaves.count)
         edges = grouping.result()
         breakpoints = SharedBreakpoints(edges, pool.map(
             lambda run: _boundary_breakpoints(leaves, run[2]), _runs(leaves)))
@@ -293,23 +293,57 @@ class _InlineExecutor:
 
 
 class _Assembly:
-    """The mesh arrays of successive runs, joined at the end."""
+    """The mesh arrays of successive runs, copied into place as each run arrives.
 
-    def __init__(self):
-        self.parts = {key: [] for key in ("positions", "normals", "texcoords", "faces",
-                                          "face_patch_index", "vertex_patch_index")}
-        self.vertex_count = 0
+    The arrays are allocated once, with room for the whole mesh as extrapolated from the
+    first run's triangles and vertices per leaf (plus a margin), grown in place if a later
+    run needs more (``ndarray.resize``, a ``realloc``) and cut to size at the end (a
+    ``realloc`` too, which keeps the pages). The copies into fresh memory, whose page faults
+    cost several times the copying, then overlap with the building of later runs, where a
+    concatenation at the end ran alone.
+
+    Args:
+        leaf_count: leaves of the whole subdivision.
+    """
+
+    #: Arrays indexed by vertex, and by face.
+    VERTEX_KEYS = ("positions", "normals", "texcoords", "vertex_patch_index")
+    FACE_KEYS = ("faces", "face_patch_index")
+    #: Room allocated beyond the extrapolation of the first run.
+    MARGIN = 1.25
+
+    def __init__(self, leaf_count):
+        self.leaf_count = leaf_count
+        self.out = None
+        self.vertex_count = self.face_count = 0
 
     def add(self, run):
-        run["faces"] += np.uint32(self.vertex_count)    # the run's own uint32 array
-        self.vertex_count += run["positions"].shape[0]
-        for key, value in run.items():
-            self.parts[key].append(value)
+        leaves = run.pop("leaf_count")
+        if self.out is None:
+            scale = self.MARGIN * self.leaf_count / max(leaves, 1)
+            self.out = {key: np.empty((int(scale * value.shape[0]) + 1024,) + value.shape[1:],
+                                      value.dtype) for key, value in run.items()}
+        for keys, start in ((self.VERTEX_KEYS, self.vertex_count),
+                            (self.FACE_KEYS, self.face_count)):
+            stop = start + run[keys[0]].shape[0]
+            for key in keys:
+                array = self.out[key]
+                if stop > array.shape[0]:       # in place: no other reference to the array
+                    array.resize((max(stop, int(1.5 * array.shape[0])),) + array.shape[1:],
+                                 refcheck=False)
+                if key == "faces":              # indices of the run's vertices, shifted
+                    np.add(run[key], np.uint32(self.vertex_count), out=array[start:stop])
+                else:
+                    array[start:stop] = run[key]
+        self.vertex_count += run[self.VERTEX_KEYS[0]].shape[0]
+        self.face_count += run[self.FACE_KEYS[0]].shape[0]
 
     def arrays(self):
-        out = {}
-        for key in list(self.parts):
-            out[key] = np.concatenate(self.parts.pop(key))  # one list freed at a time
+        out, self.out = self.out, None
+        for keys, count in ((self.VERTEX_KEYS, self.vertex_count),
+                            (self.FACE_KEYS, self.face_count)):
+            for key in keys:
+                out[key].resize((count,) + out[key].shape[1:], refcheck=False)
         return out
 
 
@@ -319,14 +353,16 @@ def _triangulate(cp, leaves, sl, first, last, edges, breakpoints):
     """The topology of patches ``first:last`` (leaves ``sl``), numpy only (any thread): faces
     indexing the run's vertices, the vertices' ``(patch, U, V)`` and the inputs of their
     kernel, for :func:`_launch`."""
-    p = leaves.patch_index[sl].astype(np.int64) - first
-    U0, V0 = leaves.uv_min[sl, 0].astype(np.int64), leaves.uv_min[sl, 1].astype(np.int64)
-    size = UV_SCALE >> leaves.depth[sl].astype(np.int64)
+    # 32-bit integers throughout (the run's grid has far fewer than 2**31 points; the sparse
+    # numbering makes 64-bit keys of its own): the topology is memory-bound numpy.
+    p = leaves.patch_index[sl] - np.int32(first)
+    U0, V0 = leaves.uv_min[sl, 0].astype(np.int32), leaves.uv_min[sl, 1].astype(np.int32)
+    size = np.int32(UV_SCALE) >> leaves.depth[sl].astype(np.int32)
     L = p.size
 
     # ---- Vertices: leaf corners and the breakpoints of shared patch edges ----
     row, t = breakpoints.on(np.arange(4 * first, 4 * last))
-    bp, bU, bV = edge_uv(row, t).T
+    bp, bU, bV = edge_uv(row, t).astype(np.int32).T
     numbering = _DenseNumbering if _DenseNumbering.fits(
         leaves.patch_depth[first:last], L, row.size) else _SparseNumbering
     grid = numbering(leaves.patch_depth[first:last], bp - first, t)
@@ -348,7 +384,8 @@ def _triangulate(cp, leaves, sl, first, last, edges, breakpoints):
     per_fan = 4 + count[:, 1] + count[:, 3] + count[:, 5] + count[:, 7]
     # Faces indexing the run's vertices (uint32: a run has far fewer than 2**31), the
     # plain leaves' first halves, then their second halves, then the fans.
-    faces = np.empty((2 * Q + int(per_fan.sum()), 3), np.uint32)
+    faces = aligned_empty((2 * Q + int(per_fan.sum()), 3), np.uint32)  # read in place by
+    # the vertex kernel's collapse test
     face_patch = np.empty(faces.shape[0], np.int32)
 
     # ---- Plain leaves: two triangles ----
@@ -395,7 +432,7 @@ def _triangulate(cp, leaves, sl, first, last, edges, breakpoints):
     texcoords = np.empty((vp.size, 2), np.float32)
     texcoords[:, 0], texcoords[:, 1] = U, Vv
     texcoords *= np.float32(1.0 / UV_SCALE)
-    return dict(faces=faces, face_patch_index=face_patch, texcoords=texcoords,
+    return dict(leaf_count=L, faces=faces, face_patch_index=face_patch, texcoords=texcoords,
                 vertex_patch_index=(vp + first).astype(np.int32),
                 kernel=_vertex_inputs(cp, first, last, vp, U, Vv, edges))
 
@@ -405,14 +442,13 @@ def _launch(topology):
     (the one that owns the frozen kernels). Returns ``read``: ``read()``, on this thread
     once the kernel may be done, returns ``finish``, and ``finish()`` (any thread) the run's
     arrays."""
-    evaluated = _vertex_attributes(*topology.pop("kernel"))
+    evaluated = _vertex_attributes(*topology.pop("kernel"), topology["faces"])
 
     def read():
-        positions, normals = evaluated()
+        positions, normals, collapsed = evaluated()
 
         def finish():
             # ---- Drop triangles collapsed to a segment (at poles) ----
-            collapsed = _collapsed(positions, topology["faces"])
             if collapsed.any():
                 for key in ("faces", "face_patch_index"):
                     topology[key] = topology[key][~collapsed]
@@ -441,15 +477,16 @@ class _DenseNumbering:
             + 4096
 
     def __init__(self, patch_depth, bp, t):
-        depth = patch_depth.astype(np.int64)
+        depth = patch_depth.astype(np.int32)
         if t.size:  # breakpoints from deeper neighbours refine the patch's grid
             step = t & -t
-            np.maximum.at(depth, bp, UV_BITS - np.log2(step).astype(np.int64))
-        self.shift = UV_BITS - depth
-        self.side = (1 << depth) + 1
-        area = self.side * self.side
-        self.base = np.cumsum(area) - area
+            np.maximum.at(depth, bp, UV_BITS - np.log2(step).astype(np.int32))
+        self.shift = np.int32(UV_BITS) - depth
+        self.side = (np.int32(1) << depth) + np.int32(1)
+        area = self.side.astype(np.int64) ** 2
         self.total = int(area.sum())
+        # int32 positions: fits() keeps the grids far below 2**31 points.
+        self.base = (np.cumsum(area) - area).astype(np.int32)
 
     def _position(self, p, U, V):
         shift = self.shift[p]
@@ -469,22 +506,22 @@ class _DenseNumbering:
         rank = _running_count(mark)
         corners = [rank[c] for c in (c00, c10, c11, c01)]
         del c00, c10, c11, c01
-        at = np.flatnonzero(mark)
+        at = np.flatnonzero(mark).astype(np.int32)
         per_patch = np.diff(rank[self.base + self.side * self.side - 1], prepend=-1)
-        vp = np.repeat(np.arange(self.base.size), per_patch)
+        vp = np.repeat(np.arange(self.base.size, dtype=np.int32), per_patch)
         local = at - self.base[vp]
         side = self.side[vp]
         # local // side, exactly (the quotient of integers below 2**31 is at least 1 / side
         # away from the next integer, far above float64 rounding), without integer division.
-        vv = (local / side).astype(np.int64)
+        vv = (local / side).astype(np.int32)
         vu = local - vv * side
         # ---- The transposed grids: (patch, u, v) order ----
         transposed = self.base[vp] + vu * side + vv
         mark[:] = False
         mark[transposed] = True
         v_rank = _running_count(mark)[transposed]
-        v_order = np.empty(vp.size, np.int64)
-        v_order[v_rank] = np.arange(vp.size)
+        v_order = np.empty(vp.size, np.int32)
+        v_order[v_rank] = np.arange(vp.size, dtype=np.int32)
         shift = self.shift[vp]
         return corners, v_rank, v_order, vp, vu << shift, vv << shift
 
@@ -503,8 +540,8 @@ class _SparseNumbering:
         self.bits = max(1, int(patch_depth.size * self.side * self.side - 1).bit_length())
 
     def _key(self, p, a, b):
-        """Keys ordering by patch, then ``b``, then ``a`` (grid units)."""
-        return (p * self.side + b) * self.side + a
+        """Keys ordering by patch, then ``b``, then ``a`` (grid units), in 64 bits."""
+        return (p.astype(np.int64) * self.side + b) * self.side + a
 
     def number(self, p, U0, V0, size, bp, bU, bV):
         """As :meth:`_DenseNumbering.number`."""
@@ -582,10 +619,10 @@ def _vertex_inputs(cp, first, last, p, U, V, edges):
             patch_math.normal_scale(run), curves, curve, T)
 
 
-def _vertex_attributes(run, p, U, V, scale, curves, curve, T):
-    """float32 positions and normals of a run's vertices from :func:`_vertex_inputs`: a
-    function returning them as ``(V, 3)`` numpy arrays, to call once the kernel, launched
-    now, may be done.
+def _vertex_attributes(run, p, U, V, scale, curves, curve, T, faces):
+    """float32 positions and normals of a run's vertices from :func:`_vertex_inputs`, and
+    which of its ``(F, 3)`` ``faces`` collapse: a function returning them as ``(V, 3)`` numpy
+    arrays and an ``(F,)`` bool mask, to call once the kernel, launched now, may be done.
 
     Patch corners take their control point, points on patch edges their canonical boundary
     curve (so patches sharing an edge agree exactly: the same curve, parameter and kernel),
@@ -598,13 +635,13 @@ def _vertex_attributes(run, p, U, V, scale, curves, curve, T):
     Float, UInt32 = backend.Float64, backend.UInt32
     inputs = (backend_array(Float, run), backend_array(UInt32, p), backend_array(UInt32, U),
               backend_array(UInt32, V), backend_array(Float, scale))
-    positions, normals, degenerate = _evaluate(*inputs, backend_array(Float, curves),
-                                               backend_array(UInt32, curve),
-                                               backend_array(UInt32, T))
+    positions, normals, degenerate, collapsed = _evaluate(
+        *inputs, backend_array(Float, curves), backend_array(UInt32, curve),
+        backend_array(UInt32, T), backend_array(UInt32, faces))
 
     def evaluated():
-        """``(V, 3)`` float32 positions and normals."""
-        out = [_rows(a) for a in (positions, normals)]
+        """``(V, 3)`` float32 positions and normals, ``(F,)`` collapsed faces."""
+        out = [_rows(a) for a in (positions, normals)] + [collapsed.numpy()]
         poles = dr.compress(degenerate)
         if dr.width(poles):
             buffer, patch, U, V, scale = inputs
@@ -616,7 +653,7 @@ def _vertex_attributes(run, p, U, V, scale, curves, curve, T):
 
 
 @frozen
-def _evaluate(buffer, patch, U, V, scale, curves, curve, T):
+def _evaluate(buffer, patch, U, V, scale, curves, curve, T, faces):
     """The kernel of :func:`_vertex_attributes` (frozen: traced once, replayed per run).
 
     Args:
@@ -625,10 +662,12 @@ def _evaluate(buffer, patch, U, V, scale, curves, curve, T):
         scale: each patch's :func:`~mi_bezier.core.patch.normal_scale`.
         curves: flat ``(C, 4, 3)`` canonical curves; ``curve``, ``T``: each edge vertex's
             curve and integer parameter along it.
+        faces: flat ``(F, 3)`` vertex numbers of the run's triangles.
 
     Returns:
-        float32 positions and unit normals, and where the normal needs the limit at a pole
-        (:func:`_pole_normals`).
+        float32 positions and unit normals, where the normal needs the limit at a pole
+        (:func:`_pole_normals`), and the faces with two vertices at the same float32
+        position (:func:`_collapsed`).
     """
     backend = array_module()
     Float, Array3 = type(buffer), backend.Array3f64
@@ -642,8 +681,8 @@ def _evaluate(buffer, patch, U, V, scale, curves, curve, T):
     _, B1, B2, B3 = patch_math.bernstein(Float(T) * (1.0 / UV_SCALE))
     on_curve = c[0] + (B1 * (c[1] - c[0]) + B2 * (c[2] - c[0]) + B3 * (c[3] - c[0]))
     corner = dr.select(U == 0, dr.select(V == 0, P[0], P[3]), dr.select(V == 0, P[12], P[15]))
-    position = dr.select(on_u & on_v, corner, dr.select(edge, on_curve, S))
-    return backend.Array3f(position), backend.Array3f(n), degenerate
+    position = backend.Array3f(dr.select(on_u & on_v, corner, dr.select(edge, on_curve, S)))
+    return position, backend.Array3f(n), degenerate, _collapsed(position, faces)
 
 
 def _pole_normals(buffer, patch, U, V, scale):
@@ -666,13 +705,11 @@ def _rows(vectors):
 
 
 def _collapsed(positions, faces):
-    """Triangles with two vertices at the same float32 position (at poles)."""
-    bits = (positions + np.float32(0.0)).view(np.uint32)   # +0.0: -0.0 and 0.0 alike
-    xy = (bits[:, 0].astype(np.uint64) << np.uint64(32)) | bits[:, 1]
-    a, b, c = xy[faces[:, 0]], xy[faces[:, 1]], xy[faces[:, 2]]
-    candidate = np.flatnonzero((a == b) | (b == c) | (c == a))
-    out = np.zeros(faces.shape[0], bool)
-    if candidate.size:
-        a, b, c = (bits[faces[candidate, k]] for k in range(3))
-        out[candidate] = np.all(a == b, 1) | np.all(b == c, 1) | np.all(c == a, 1)
-    return out
+    """Triangles with two vertices at the same float32 position (at poles): a Dr.Jit mask
+    over the flat ``(F, 3)`` ``faces`` (``==`` on floats: ``-0.0`` and ``0.0`` alike; the
+    positions are finite)."""
+    UInt32 = type(faces)
+    first = dr.arange(UInt32, dr.width(faces) // 3) * 3
+    a, b, c = (dr.gather(type(positions), positions, dr.gather(UInt32, faces, first + k))
+               for k in range(3))
+    return dr.all(a == b) | dr.all(b == c) | dr.all(c == a)
