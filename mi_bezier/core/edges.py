@@ -289,12 +289,16 @@ def _lexicographic_less(a, b):
     return less
 
 
-def edge_uv(row, t):
-    """``(patch, U, V)`` of parameter ``t`` on edge rows ``row``."""
-    p, e = row // 4, row % 4
-    U = np.select([e == 0, e == 1, e == 2], [t, UV_SCALE, t], 0)
-    V = np.select([e == 0, e == 1, e == 2], [0, t, UV_SCALE], t)
-    return np.stack([p, U, V], 1)
+def edge_uv(row, t, dtype=np.int64):
+    """``(patch, U, V)`` of parameter ``t`` on edge rows ``row``: a ``(K, 3)`` array of
+    ``dtype``."""
+    row, t = np.asarray(row).astype(dtype), np.asarray(t).astype(dtype)
+    e = row & 3
+    out = np.empty((row.size, 3), dtype)
+    out[:, 0] = row >> 2
+    out[:, 1] = np.where(e == 1, UV_SCALE, np.where(e == 3, 0, t))   # v=0 and v=1 run along u
+    out[:, 2] = np.where(e == 0, 0, np.where(e == 2, UV_SCALE, t))
+    return out
 
 
 __all__ = ["EDGE_NAMES", "PatchEdges", "SharedBreakpoints", "edge_statistics", "edge_uv"]

@@ -45,6 +45,7 @@ orders the faces and fan centres: the mesh is the same set of vertices and trian
 
 from __future__ import annotations
 
+import functools
 import os
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -254,18 +255,21 @@ def _runs(leaves):
 
 
 def _boundary_breakpoints(leaves, sl):
-    """``(rows, t)`` of the leaf corners of a run that lie on patch edges."""
-    p = leaves.patch_index[sl].astype(np.int64)
-    U0, V0 = leaves.uv_min[sl, 0].astype(np.int64), leaves.uv_min[sl, 1].astype(np.int64)
-    size = UV_SCALE >> leaves.depth[sl].astype(np.int64)
-    U1, V1 = U0 + size, V0 + size
+    """``(rows, t)`` of the breakpoints that the leaves of a run put on their patches' edges.
+
+    The leaves along an edge partition it, so each breakpoint inside the edge is the lower
+    end of exactly one of them: only lower ends are listed (upper ends would repeat them).
+    """
+    p = leaves.patch_index[sl]
+    U0, V0 = leaves.uv_min[sl, 0], leaves.uv_min[sl, 1]
+    far = np.int32(UV_SCALE) - (np.int32(UV_SCALE) >> leaves.depth[sl].astype(np.int32))
     rows, ts = [], []
-    for e, on, lo, hi in ((0, V0 == 0, U0, U1), (1, U1 == UV_SCALE, V0, V1),
-                          (2, V1 == UV_SCALE, U0, U1), (3, U0 == 0, V0, V1)):
-        row = 4 * p[on] + e
-        rows += [row, row]
-        ts += [lo[on], hi[on]]
-    return np.concatenate(rows), np.concatenate(ts)
+    for e, on, t in ((0, V0 == 0, U0), (1, U0 == far, V0), (2, V0 == far, U0),
+                     (3, U0 == 0, V0)):
+        on &= t > 0
+        rows.append(4 * p[on].astype(np.int64) + e)
+        ts.append(t[on])
+    return np.concatenate(rows), np.concatenate(ts).astype(np.int64)
 
 
 class _InlineExecutor:
@@ -352,21 +356,131 @@ class _Assembly:
 def _triangulate(cp, leaves, sl, first, last, edges, breakpoints):
     """The topology of patches ``first:last`` (leaves ``sl``), numpy only (any thread): faces
     indexing the run's vertices, the vertices' ``(patch, U, V)`` and the inputs of their
-    kernel, for :func:`_launch`."""
+    kernel, for :func:`_launch`.
+
+    Uniform patches (every leaf at the depth of the patch's finest vertex, so its vertices
+    are its whole grid) are triangulated from a template (:func:`_uniform_topology`), the
+    others leaf by leaf (:func:`_adaptive_topology`); the run lists the uniform patches'
+    vertices and faces first.
+    """
     # 32-bit integers throughout (the run's grid has far fewer than 2**31 points; the sparse
-    # numbering makes 64-bit keys of its own): the topology is memory-bound numpy.
+    # numbering makes 64-bit keys of its own): the topology is numpy over many small arrays.
     p = leaves.patch_index[sl] - np.int32(first)
-    U0, V0 = leaves.uv_min[sl, 0].astype(np.int32), leaves.uv_min[sl, 1].astype(np.int32)
-    size = np.int32(UV_SCALE) >> leaves.depth[sl].astype(np.int32)
     L = p.size
 
     # ---- Vertices: leaf corners and the breakpoints of shared patch edges ----
     row, t = breakpoints.on(np.arange(4 * first, 4 * last))
-    bp, bU, bV = edge_uv(row, t).astype(np.int32).T
-    numbering = _DenseNumbering if _DenseNumbering.fits(
-        leaves.patch_depth[first:last], L, row.size) else _SparseNumbering
-    grid = numbering(leaves.patch_depth[first:last], bp - first, t)
-    (c00, c10, c11, c01), v_rank, v_order, vp, vU, vV = grid.number(p, U0, V0, size, bp - first,
+    bp, bU, bV = edge_uv(row, t, np.int32).T
+    bp -= np.int32(first)
+    depth = _grid_depth(leaves.patch_depth[first:last], bp, t)
+    uniform = np.bincount(p, minlength=last - first) == np.int64(4) ** depth
+    parts = [_uniform_topology(np.flatnonzero(uniform).astype(np.int32), depth[uniform])]
+    if not uniform.all():
+        adaptive = np.flatnonzero(~uniform).astype(np.int32)
+        compact = np.cumsum(~uniform, dtype=np.int32) - np.int32(1)  # run patch -> adaptive
+        keep, on = ~uniform[p], ~uniform[bp]
+        part = _adaptive_topology(
+            compact[p[keep]], leaves.uv_min[sl][keep], leaves.depth[sl][keep],
+            leaves.patch_depth[first:last][adaptive], compact[bp[on]], bU[on], bV[on], t[on])
+        faces, face_patch, vp, U, V = part
+        parts.append((faces, adaptive[face_patch], adaptive[vp], U, V))
+    if len(parts) == 1:
+        faces, face_patch, vp, U, Vv = parts[0]
+    else:
+        (f0, fp0, vp0, U_0, V_0), (f1, fp1, vp1, U_1, V_1) = parts
+        faces = aligned_empty((f0.shape[0] + f1.shape[0], 3), np.uint32)
+        faces[:f0.shape[0]] = f0
+        np.add(f1, np.uint32(vp0.size), out=faces[f0.shape[0]:])
+        face_patch, vp, U, Vv = (np.concatenate(pair) for pair in
+                                 ((fp0, fp1), (vp0, vp1), (U_0, U_1), (V_0, V_1)))
+    # U / UV_SCALE is exact in float32 (U has at most 21 bits).
+    texcoords = np.empty((vp.size, 2), np.float32)
+    texcoords[:, 0], texcoords[:, 1] = U, Vv
+    texcoords *= np.float32(1.0 / UV_SCALE)
+    return dict(leaf_count=L, faces=faces, face_patch_index=face_patch + np.int32(first),
+                texcoords=texcoords, vertex_patch_index=vp + np.int32(first),
+                kernel=_vertex_inputs(cp, first, last, vp, U, Vv, edges))
+
+
+def _grid_depth(patch_depth, bp, t):
+    """``(n,)`` int32: the level of each patch's finest vertex, its deepest leaf or a
+    breakpoint (``bp`` patches, parameters ``t``) a deeper neighbour puts on its edges."""
+    depth = patch_depth.astype(np.int32)
+    if t.size:
+        step = t & -t
+        np.maximum.at(depth, bp, UV_BITS - np.log2(step).astype(np.int32))
+    return depth
+
+
+def _uniform_topology(patch, depth):
+    """The grids of uniform patches: every leaf of patch ``patch[k]`` is at ``depth[k]``, so
+    its ``(2**d + 1)²`` grid points are its vertices, in ``(v, u)`` order, and each leaf gives
+    the two triangles of :func:`_adaptive_topology` (no T-junctions).
+
+    Returns:
+        ``(faces, face_patch, vertex_patch, U, V)`` as :func:`_adaptive_topology`, patches of
+        one depth together.
+    """
+    levels = np.unique(depth)
+    groups = [(_grid_template(int(d)), patch[depth == d]) for d in levels]
+    faces = aligned_empty((sum(f.shape[0] * mine.size for (f, _, _), mine in groups), 3),
+                          np.uint32)
+    face_patch, vp, U, V = [], [], [], []
+    vertex, face = 0, 0
+    for (faces_d, U_d, V_d), mine in groups:
+        n, m = U_d.size, faces_d.shape[0] * mine.size
+        base = (vertex + n * np.arange(mine.size, dtype=np.int64)).astype(np.uint32)
+        np.add(faces_d[None], base[:, None, None], out=faces[face:face + m].reshape(-1, *faces_d.shape))
+        face_patch.append(np.repeat(mine, faces_d.shape[0]))
+        vp.append(np.repeat(mine, n))
+        U.append(np.tile(U_d, mine.size))
+        V.append(np.tile(V_d, mine.size))
+        vertex, face = vertex + n * mine.size, face + m
+    empty = [np.zeros(0, np.int32)]
+    return (faces,) + tuple(np.concatenate(part or empty) for part in (face_patch, vp, U, V))
+
+
+@functools.lru_cache(maxsize=None)
+def _grid_template(depth):
+    """The triangles and vertices of one uniform patch at ``depth``: ``(faces, U, V)``, faces
+    ``(2 · 4**depth, 3)`` uint32 (leaf ``(i, j)``: ``(c00, c10, c11)`` and ``(c00, c11,
+    c01)``), the vertices' int32 parameters in ``(v, u)`` order (read-only, cached)."""
+    cells, side = 1 << depth, (1 << depth) + 1
+    j, i = np.divmod(np.arange(cells * cells, dtype=np.int64), cells)
+    c00 = j * side + i
+    c10, c01 = c00 + 1, c00 + side
+    c11 = c01 + 1
+    faces = np.stack([np.stack([c00, c10, c11], 1), np.stack([c00, c11, c01], 1)], 1)
+    faces = faces.reshape(-1, 3).astype(np.uint32)
+    V, U = np.divmod(np.arange(side * side, dtype=np.int32), np.int32(side))
+    shift = UV_BITS - depth
+    out = (faces, U << shift, V << shift)
+    for array in out:
+        array.flags.writeable = False
+    return out
+
+
+def _adaptive_topology(p, uv_min, leaf_depth, patch_depth, bp, bU, bV, t):
+    """The triangles of arbitrary leaves: vertex numbering, T-junctions, fans.
+
+    Args:
+        p: ``(L,)`` int32 patch of each leaf (``0 <= p < n``); ``uv_min``, ``leaf_depth``: the
+            leaves' lower corners and depths.
+        patch_depth: ``(n,)`` the deepest leaf of each patch.
+        bp, bU, bV, t: breakpoints of shared edges: patch, ``(U, V)`` and edge parameter.
+
+    Returns:
+        ``(faces, face_patch, vertex_patch, U, V)``: ``(F, 3)`` uint32 faces indexing the
+        vertices, each face's patch, and each vertex's patch and integer parameters (grid
+        vertices in ``(patch, v, u)`` order, then the fan centres).
+    """
+    U0, V0 = uv_min[:, 0].astype(np.int32), uv_min[:, 1].astype(np.int32)
+    size = np.int32(UV_SCALE) >> leaf_depth.astype(np.int32)
+    L = p.size
+    numbering = _DenseNumbering if _DenseNumbering.fits(patch_depth, L, bp.size) \
+        else _SparseNumbering
+    grid = numbering(patch_depth, bp, t)
+    (c00, c10, c11, c01), v_rank, v_order, vp, vU, vV = grid.number(p, U0, V0, size, bp,
                                                                     bU, bV)
     V = vp.size
 
@@ -394,7 +508,7 @@ def _triangulate(cp, leaves, sl, first, last, edges, breakpoints):
     corner = c11[plain]
     faces[:Q, 2], faces[Q:2 * Q, 1] = corner, corner
     faces[:Q, 1], faces[Q:2 * Q, 2] = c10[plain], c01[plain]
-    face_patch[:Q] = p[plain] + first
+    face_patch[:Q] = p[plain]
     face_patch[Q:2 * Q] = face_patch[:Q]
 
     # ---- Leaves with T-junctions: a fan around the centre, boundary counter-clockwise ----
@@ -421,20 +535,12 @@ def _triangulate(cp, leaves, sl, first, last, edges, breakpoints):
         out[:, 0] = V + owner
         out[:, 1] = boundary
         out[:, 2] = boundary[following]
-        face_patch[2 * Q:] = (p[fan] + first)[owner]
+        face_patch[2 * Q:] = p[fan][owner]
 
-    # ---- Vertex attributes: grid vertices, then the fan centres ----
+    # ---- Vertices: grid vertices, then the fan centres ----
     half = size[fan] >> 1
-    vp = np.concatenate([vp, p[fan]])
-    U = np.concatenate([vU, U0[fan] + half])
-    Vv = np.concatenate([vV, V0[fan] + half])
-    # U / UV_SCALE is exact in float32 (U has at most 21 bits).
-    texcoords = np.empty((vp.size, 2), np.float32)
-    texcoords[:, 0], texcoords[:, 1] = U, Vv
-    texcoords *= np.float32(1.0 / UV_SCALE)
-    return dict(leaf_count=L, faces=faces, face_patch_index=face_patch, texcoords=texcoords,
-                vertex_patch_index=(vp + first).astype(np.int32),
-                kernel=_vertex_inputs(cp, first, last, vp, U, Vv, edges))
+    return (faces, face_patch, np.concatenate([vp, p[fan]]),
+            np.concatenate([vU, U0[fan] + half]), np.concatenate([vV, V0[fan] + half]))
 
 
 def _launch(topology):
