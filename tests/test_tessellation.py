@@ -492,3 +492,47 @@ def test16_float32_input_and_worker_threads(teapot, lean, monkeypatch):
             np.testing.assert_array_equal(getattr(mesh, key), getattr(meshes[0], key))
     error, _ = max_triangle_error(meshes[0], cp32.astype(np.float64))
     assert error <= max_error + F32_SLACK * diagonal(teapot)
+
+
+def mesh_as_sets(mesh):
+    """A mesh as sorted arrays of its vertices ``(position, uv, patch)`` and of its oriented
+    triangles (vertex ids in that order, rotated to start at the smallest, with the patch):
+    independent of how vertices and faces are numbered."""
+    key = np.concatenate([mesh.positions.view(np.uint32), mesh.texcoords.view(np.uint32),
+                          mesh.vertex_patch_index.view(np.uint32)[:, None]], 1)
+    vertices, ids = np.unique(key, axis=0, return_inverse=True)
+    corners = ids.reshape(-1)[mesh.faces]
+    first = np.argmin(corners, 1)
+    rows = np.arange(corners.shape[0])
+    rotated = np.stack([corners[rows, (first + k) % 3] for k in range(3)]
+                       + [mesh.face_patch_index], 1)
+    return vertices, np.unique(rotated, axis=0), corners.shape[0]
+
+
+def test17_uniform_patches_as_adaptive(teapot, monkeypatch):
+    """Patches whose leaves all lie at their grid's depth are triangulated from a template;
+    the leaf-by-leaf path, forced for every patch, gives the same vertices and triangles.
+    The cases mix uniform and adaptive patches (checked), with breakpoints between them."""
+    from mi_bezier import models
+    from mi_bezier.mesh import tessellation
+    grid_depth = tessellation._grid_depth
+    cases = [(teapot, 1e-2), (teapot, 1e-3), (models.grid_of(models.torus(), 9), 1e-3),
+             (models.terrain(n=12), 1e-4)]
+    mixed = 0
+    for cp, relative in cases:
+        max_error = relative * diagonal(cp)
+        mesh = tessellate(cp, max_error)
+        leaves = mesh.leaves
+        uniform = np.ones(cp.shape[0], bool)
+        np.logical_and.at(uniform, leaves.patch_index,
+                          leaves.depth == mesh.patch_depth[leaves.patch_index])
+        mixed += 0 < uniform.mean() < 1
+        monkeypatch.setattr(tessellation, "_grid_depth",
+                            lambda *args: grid_depth(*args) + 1)   # no patch is uniform
+        adaptive = tessellate(cp, max_error)
+        monkeypatch.setattr(tessellation, "_grid_depth", grid_depth)
+        a, b = mesh_as_sets(mesh), mesh_as_sets(adaptive)
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+        assert a[2] == b[2]
+    assert mixed >= 2
