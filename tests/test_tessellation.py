@@ -404,8 +404,8 @@ def lean(monkeypatch):
         monkeypatch.setattr(tessellation, "RUN_LEAVES", 200)
         monkeypatch.setattr(tessellation._DenseNumbering, "FACTOR", 10 ** 9 if dense else -10 ** 9)
         walk = subdivision.subdivide_leaves
-        monkeypatch.setattr(tessellation, "subdivide_leaves", lambda cp, accept, bounds: walk(
-            cp, accept, bounds, batch_nodes=16, run_leaves=150))
+        monkeypatch.setattr(tessellation, "subdivide_leaves", lambda cp, accept, bounds, **kw: walk(
+            cp, accept, bounds, batch_nodes=16, run_leaves=150, **kw))
     return configure
 
 

@@ -50,6 +50,7 @@ class PatchEdges:
         for rows, canonical in self._slices(first_pass=True):
             digest[rows] = _digest(canonical)
         self.group, self.representative = self._groups(digest)
+        self._members = None
 
     def _slices(self, first_pass=False):
         """``(rows, canonical curves (12, n))`` slice by slice, coordinates major; the first
@@ -127,8 +128,10 @@ class PatchEdges:
         return extra
 
     def members(self) -> np.ndarray:
-        """``(G,)`` number of patch edges on each canonical curve."""
-        return np.bincount(self.group, minlength=self.representative.size)
+        """``(G,)`` number of patch edges on each canonical curve (computed once)."""
+        if self._members is None:
+            self._members = np.bincount(self.group, minlength=self.representative.size)
+        return self._members
 
     def canonical_parameter(self, row, t):
         """Integer parameter along the canonical curve for parameter ``t`` on edge ``row``."""
@@ -165,8 +168,8 @@ class SharedBreakpoints:
 
     Args:
         edges: the :class:`PatchEdges`.
-        pieces: iterable of ``(rows, t)``: edge rows ``4 * patch + e`` of leaf corners that
-            lie on patch edges, and their integer parameters along the edge (any repeats).
+        pieces: iterable of :meth:`piece_keys` arrays (pieces of the leaves, any repeats;
+            they may be made on other threads).
 
     Attributes:
         keys: sorted distinct ``group * (UV_SCALE + 1) + T`` of the breakpoints of shared
@@ -175,19 +178,22 @@ class SharedBreakpoints:
 
     def __init__(self, edges, pieces):
         self.edges = edges
-        members = edges.members()
-        parts = []
-        for rows, t in pieces:
-            rows, t = np.asarray(rows, np.int64), np.asarray(t, np.int64)
-            keep = (t > 0) & (t < UV_SCALE) & (members[edges.group[rows]] >= 2)
-            rows, t = rows[keep], t[keep]
-            parts.append(_distinct(edges.group[rows] * _T_BASE
-                                   + edges.canonical_parameter(rows, t)))
+        parts = list(pieces)
         self.keys = _distinct(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
         # The breakpoints of group g are keys[group_start[g]:group_start[g + 1]] (sorted
         # needles: one pass).
         self._group_start = np.searchsorted(
             self.keys, np.arange(edges.representative.size + 1, dtype=np.int64) * _T_BASE)
+
+    @staticmethod
+    def piece_keys(edges, rows, t):
+        """The distinct keys (see ``keys``) of breakpoints ``t`` on edge rows ``rows``
+        (``4 * patch + e``; leaf corners on patch edges, any repeats), those of shared
+        curves strictly inside them."""
+        rows, t = np.asarray(rows, np.int64), np.asarray(t, np.int64)
+        keep = (t > 0) & (t < UV_SCALE) & (edges.members()[edges.group[rows]] >= 2)
+        rows, t = rows[keep], t[keep]
+        return _distinct(edges.group[rows] * _T_BASE + edges.canonical_parameter(rows, t))
 
     def on(self, rows):
         """Every breakpoint of the groups of edges ``rows``, expressed on those edges.

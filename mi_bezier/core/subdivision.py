@@ -222,7 +222,7 @@ class Leaves:
 
 def subdivide_leaves(control_points, accept, with_bounds: bool = False,
                      max_depth: int = MAX_DEPTH, batch_nodes: int = BATCH_NODES,
-                     run_leaves: int = RUN_LEAVES) -> Leaves:
+                     run_leaves: int = RUN_LEAVES, on_leaves=None) -> Leaves:
     """The leaves of the quadtree of :func:`subdivide` for a test on :func:`leaf_error`, found
     with memory bounded by the batch width.
 
@@ -246,6 +246,9 @@ def subdivide_leaves(control_points, accept, with_bounds: bool = False,
         max_depth: deepest level, at most :data:`MAX_DEPTH`.
         batch_nodes: widest batch (a multiple of 4).
         run_leaves: leaves aimed at per run of patches.
+        on_leaves: ``None``, or ``on_leaves(patch_index, u, v, depth)``, called with the
+            leaves of each batch as they are found (int32 arrays, and the batch's depth), so
+            that a caller can start work on them while the walk goes on.
 
     Returns:
         The :class:`Leaves`.
@@ -258,7 +261,8 @@ def subdivide_leaves(control_points, accept, with_bounds: bool = False,
     cp = patches.source(control_points)
     max_depth = min(int(max_depth), MAX_DEPTH)
     batch_nodes = max(4, int(batch_nodes) // 4 * 4)
-    walk = _LeafWalk(accept, bool(with_bounds), max_depth, batch_nodes, UInt32, cp.count)
+    walk = _LeafWalk(accept, bool(with_bounds), max_depth, batch_nodes, UInt32, cp.count,
+                     on_leaves)
 
     patch_offsets, leaf_offsets = [0], [0]
     start, per_run = 0, min(batch_nodes, 256)
@@ -305,7 +309,9 @@ def aligned_empty(shape, dtype) -> np.ndarray:
 class _LeafWalk:
     """Depth-first walk of the quadtree in bounded batches, collecting the leaves."""
 
-    def __init__(self, accept, with_bounds, max_depth, batch_nodes, UInt32, patch_count):
+    def __init__(self, accept, with_bounds, max_depth, batch_nodes, UInt32, patch_count,
+                 on_leaves=None):
+        self.on_leaves = on_leaves
         self.accept, self.with_bounds = accept, with_bounds
         self.max_depth, self.batch_nodes, self.UInt32 = max_depth, batch_nodes, UInt32
         self.parts = []                      # (patch, u, v, depth) per batch
@@ -353,6 +359,8 @@ class _LeafWalk:
             self.error = max(self.error, float(error[leaf].max()))
             ix = patch[leaf]
             self.parts.append((ix, u[leaf], v[leaf], depth))
+            if self.on_leaves is not None:
+                self.on_leaves(*self.parts[-1])
             self.leaf_count += ix.size
             # ``patch`` is sorted (children follow their parents): one update per patch.
             ix = ix[np.concatenate([[True], ix[1:] != ix[:-1]])]

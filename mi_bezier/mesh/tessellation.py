@@ -183,12 +183,17 @@ def tessellate(control_points, max_error: float | None = None, screen=None) -> T
     with ThreadPoolExecutor(TOPOLOGY_WORKERS, thread_name_prefix="mi_bezier-mesh") \
             if threaded else _InlineExecutor() as pool:
         # The edge grouping (numpy) runs while the subdivision (mostly Dr.Jit) does.
-        grouping = pool.submit(PatchEdges, cp)
-        leaves = subdivide_leaves(cp, accept, with_bounds)
+        # The edge grouping (numpy) and the breakpoints that leaves put on patch edges are
+        # found while the subdivision (mostly Dr.Jit) goes on.
+        grouping, pieces = pool.submit(PatchEdges, cp), []
+
+        def piece_keys(*batch):
+            return SharedBreakpoints.piece_keys(grouping.result(), *_boundary_breakpoints(*batch))
+        leaves = subdivide_leaves(cp, accept, with_bounds, on_leaves=lambda *batch: pieces.append(
+            pool.submit(piece_keys, *batch)))
         mesh = _Assembly(leaves.count)
         edges = grouping.result()
-        breakpoints = SharedBreakpoints(edges, pool.map(
-            lambda run: _boundary_breakpoints(leaves, run[2]), _runs(leaves)))
+        breakpoints = SharedBreakpoints(edges, (piece.result() for piece in pieces))
         # Runs are triangulated on the pool, a few ahead. Their vertex kernels are launched
         # and read back here, in run order (Dr.Jit waits for a kernel on the thread that
         # launched it, and the frozen kernels belong to this thread): a run's results are
@@ -254,20 +259,19 @@ def _runs(leaves):
     return leaves.runs(RUN_LEAVES, RUN_PATCHES)
 
 
-def _boundary_breakpoints(leaves, sl):
-    """``(rows, t)`` of the breakpoints that the leaves of a run put on their patches' edges.
+def _boundary_breakpoints(patch_index, U0, V0, depth):
+    """``(rows, t)`` of the breakpoints that leaves (``patch_index``, lower corners ``(U0,
+    V0)``, one ``depth``) put on their patches' edges.
 
     The leaves along an edge partition it, so each breakpoint inside the edge is the lower
     end of exactly one of them: only lower ends are listed (upper ends would repeat them).
     """
-    p = leaves.patch_index[sl]
-    U0, V0 = leaves.uv_min[sl, 0], leaves.uv_min[sl, 1]
-    far = np.int32(UV_SCALE) - (np.int32(UV_SCALE) >> leaves.depth[sl].astype(np.int32))
+    far = np.int32(UV_SCALE - (UV_SCALE >> depth))
     rows, ts = [], []
     for e, on, t in ((0, V0 == 0, U0), (1, U0 == far, V0), (2, V0 == far, U0),
                      (3, U0 == 0, V0)):
         on &= t > 0
-        rows.append(4 * p[on].astype(np.int64) + e)
+        rows.append(4 * patch_index[on].astype(np.int64) + e)
         ts.append(t[on])
     return np.concatenate(rows), np.concatenate(ts).astype(np.int64)
 
