@@ -182,7 +182,6 @@ def tessellate(control_points, max_error: float | None = None, screen=None) -> T
     threaded = TOPOLOGY_WORKERS > 1 and cp.count >= THREADED_PATCHES
     with ThreadPoolExecutor(TOPOLOGY_WORKERS, thread_name_prefix="mi_bezier-mesh") \
             if threaded else _InlineExecutor() as pool:
-        # The edge grouping (numpy) runs while the subdivision (mostly Dr.Jit) does.
         # The edge grouping (numpy) and the breakpoints that leaves put on patch edges are
         # found while the subdivision (mostly Dr.Jit) goes on.
         grouping, pieces = pool.submit(PatchEdges, cp), []
@@ -210,13 +209,13 @@ def tessellate(control_points, max_error: float | None = None, screen=None) -> T
             submit()
         pending = None
         while ahead or pending is not None:
-            launched = _launch(ahead.popleft().result()) if ahead else None
+            launched = _launch(ahead.popleft().result(), mesh) if ahead else None
             submit()
             if pending is not None:
                 collected.append(pool.submit(pending()))
             pending = launched
             while len(collected) > 1 or (collected and pending is None):
-                mesh.add(collected.popleft().result())
+                mesh.add_faces(collected.popleft().result())
     return Tessellation(
         **mesh.arrays(),
         max_error=max_error if max_error is not None else leaves.error,
@@ -301,20 +300,25 @@ class _InlineExecutor:
 
 
 class _Assembly:
-    """The mesh arrays of successive runs, copied into place as each run arrives.
+    """The mesh arrays, filled run by run as each run's parts are ready.
 
     The arrays are allocated once, with room for the whole mesh as extrapolated from the
-    first run's triangles and vertices per leaf (plus a margin), grown in place if a later
+    first run's vertices and triangles per leaf (plus a margin), grown in place if a later
     run needs more (``ndarray.resize``, a ``realloc``) and cut to size at the end (a
-    ``realloc`` too, which keeps the pages). The copies into fresh memory, whose page faults
-    cost several times the copying, then overlap with the building of later runs, where a
-    concatenation at the end ran alone.
+    ``realloc`` too, which keeps the pages). A run's vertex attributes are written straight
+    into them (positions and normals by the vertex kernel's read-back, :meth:`vertex_rows`),
+    its triangles once its collapsed ones are dropped. So every value is copied once, and the
+    copies into fresh memory, whose page faults cost several times the copying, overlap with
+    the building of later runs. Only the thread that calls :func:`tessellate` writes here.
 
     Args:
         leaf_count: leaves of the whole subdivision.
     """
 
-    #: Arrays indexed by vertex, and by face.
+    #: Each array's trailing shape and type; arrays indexed by vertex, and by face.
+    LAYOUT = dict(positions=((3,), np.float32), normals=((3,), np.float32),
+                  texcoords=((2,), np.float32), vertex_patch_index=((), np.int32),
+                  faces=((3,), np.uint32), face_patch_index=((), np.int32))
     VERTEX_KEYS = ("positions", "normals", "texcoords", "vertex_patch_index")
     FACE_KEYS = ("faces", "face_patch_index")
     #: Room allocated beyond the extrapolation of the first run.
@@ -322,32 +326,49 @@ class _Assembly:
 
     def __init__(self, leaf_count):
         self.leaf_count = leaf_count
-        self.out = None
+        self.out = {}
         self.vertex_count = self.face_count = 0
 
-    def add(self, run):
-        leaves = run.pop("leaf_count")
-        if self.out is None:
-            scale = self.MARGIN * self.leaf_count / max(leaves, 1)
-            self.out = {key: np.empty((int(scale * value.shape[0]) + 1024,) + value.shape[1:],
-                                      value.dtype) for key, value in run.items()}
-        for keys, start in ((self.VERTEX_KEYS, self.vertex_count),
-                            (self.FACE_KEYS, self.face_count)):
-            stop = start + run[keys[0]].shape[0]
-            for key in keys:
-                array = self.out[key]
-                if stop > array.shape[0]:       # in place: no other reference to the array
-                    array.resize((max(stop, int(1.5 * array.shape[0])),) + array.shape[1:],
-                                 refcheck=False)
-                if key == "faces":              # indices of the run's vertices, shifted
-                    np.add(run[key], np.uint32(self.vertex_count), out=array[start:stop])
-                else:
-                    array[start:stop] = run[key]
-        self.vertex_count += run[self.VERTEX_KEYS[0]].shape[0]
-        self.face_count += run[self.FACE_KEYS[0]].shape[0]
+    def place_vertices(self, topology) -> int:
+        """Make room for the vertices of a run's ``topology`` (:func:`_triangulate`), copy
+        its texture coordinates and vertex patches in (taken out of ``topology``); returns
+        the index of its first vertex."""
+        start = self.vertex_count
+        self.vertex_count += topology["texcoords"].shape[0]
+        self._room(self.VERTEX_KEYS, self.vertex_count, topology)
+        for key in ("texcoords", "vertex_patch_index"):
+            self.out[key][start:self.vertex_count] = topology.pop(key)
+        return start
+
+    def vertex_rows(self, start, count):
+        """Views of rows ``start:start + count`` of the positions and normals (valid until the
+        next :meth:`place_vertices`)."""
+        return tuple(self.out[key][start:start + count] for key in ("positions", "normals"))
+
+    def add_faces(self, run):
+        """Copy in the triangles of a run (``faces`` indexing its vertices, which start at
+        ``vertex_start``) and their patches."""
+        start = self.face_count
+        self.face_count += run["faces"].shape[0]
+        self._room(self.FACE_KEYS, self.face_count, run)
+        np.add(run["faces"], np.uint32(run["vertex_start"]),
+               out=self.out["faces"][start:self.face_count])
+        self.out["face_patch_index"][start:self.face_count] = run["face_patch_index"]
+
+    def _room(self, keys, rows, run):
+        for key in keys:
+            trailing, dtype = self.LAYOUT[key]
+            array = self.out.get(key)
+            if array is None:
+                per_leaf = run[keys[-1]].shape[0] / max(run["leaf_count"], 1)
+                guess = int(self.MARGIN * per_leaf * self.leaf_count) + 1024
+                self.out[key] = np.empty((max(rows, guess),) + trailing, dtype)
+            elif rows > array.shape[0]:     # in place: no other reference to the array
+                array.resize((max(rows, int(1.5 * array.shape[0])),) + trailing,
+                             refcheck=False)
 
     def arrays(self):
-        out, self.out = self.out, None
+        out, self.out = self.out, {}
         for keys, count in ((self.VERTEX_KEYS, self.vertex_count),
                             (self.FACE_KEYS, self.face_count)):
             for key in keys:
@@ -547,22 +568,25 @@ def _adaptive_topology(p, uv_min, leaf_depth, patch_depth, bp, bU, bV, t):
             np.concatenate([vU, U0[fan] + half]), np.concatenate([vV, V0[fan] + half]))
 
 
-def _launch(topology):
+def _launch(topology, mesh):
     """Launch the vertex kernel of a run's ``topology`` (:func:`_triangulate`) on this thread
-    (the one that owns the frozen kernels). Returns ``read``: ``read()``, on this thread
-    once the kernel may be done, returns ``finish``, and ``finish()`` (any thread) the run's
-    arrays."""
+    (the one that owns the frozen kernels), with room for its vertices in the
+    :class:`_Assembly` ``mesh``. Returns ``read``: ``read()``, on this thread once the kernel
+    may be done, writes the positions and normals into ``mesh`` and returns ``finish``, and
+    ``finish()`` (any thread) the run's triangles for :meth:`_Assembly.add_faces`."""
+    count = topology["texcoords"].shape[0]
+    start = mesh.place_vertices(topology)
     evaluated = _vertex_attributes(*topology.pop("kernel"), topology["faces"])
 
     def read():
-        positions, normals, collapsed = evaluated()
+        collapsed = evaluated(*mesh.vertex_rows(start, count))
 
         def finish():
             # ---- Drop triangles collapsed to a segment (at poles) ----
             if collapsed.any():
                 for key in ("faces", "face_patch_index"):
                     topology[key] = topology[key][~collapsed]
-            return dict(topology, positions=positions, normals=normals)
+            return dict(topology, vertex_start=start)
         return finish
     return read
 
@@ -731,8 +755,9 @@ def _vertex_inputs(cp, first, last, p, U, V, edges):
 
 def _vertex_attributes(run, p, U, V, scale, curves, curve, T, faces):
     """float32 positions and normals of a run's vertices from :func:`_vertex_inputs`, and
-    which of its ``(F, 3)`` ``faces`` collapse: a function returning them as ``(V, 3)`` numpy
-    arrays and an ``(F,)`` bool mask, to call once the kernel, launched now, may be done.
+    which of its ``(F, 3)`` ``faces`` collapse: a function, to call once the kernel, launched
+    now, may be done, that writes them into two ``(V, 3)`` numpy arrays and returns an
+    ``(F,)`` bool mask.
 
     Patch corners take their control point, points on patch edges their canonical boundary
     curve (so patches sharing an edge agree exactly: the same curve, parameter and kernel),
@@ -749,16 +774,19 @@ def _vertex_attributes(run, p, U, V, scale, curves, curve, T, faces):
         *inputs, backend_array(Float, curves), backend_array(UInt32, curve),
         backend_array(UInt32, T), backend_array(UInt32, faces))
 
-    def evaluated():
-        """``(V, 3)`` float32 positions and normals, ``(F,)`` collapsed faces."""
-        out = [_rows(a) for a in (positions, normals)] + [collapsed.numpy()]
+    def evaluated(positions_out, normals_out):
+        """Write the float32 positions and normals into the ``(V, 3)`` arrays given; returns
+        the ``(F,)`` bool mask of collapsed faces."""
+        for out, vectors in ((positions_out, positions), (normals_out, normals)):
+            for k in range(3):
+                out[:, k] = vectors[k].numpy()
         poles = dr.compress(degenerate)
         if dr.width(poles):
             buffer, patch, U, V, scale = inputs
             n = _pole_normals(buffer, dr.gather(UInt32, patch, poles),
                               dr.gather(UInt32, U, poles), dr.gather(UInt32, V, poles), scale)
-            out[1][poles.numpy()] = n.numpy().T
-        return out
+            normals_out[poles.numpy()] = n.numpy().T
+        return collapsed.numpy()
     return evaluated
 
 
@@ -804,14 +832,6 @@ def _pole_normals(buffer, patch, U, V, scale):
     u, v = Float(U) * (1.0 / UV_SCALE), Float(V) * (1.0 / UV_SCALE)
     _, _, _, n = patches.surface(P, u, v, dr.gather(Float, scale, patch))
     return backend.Array3f(n)
-
-
-def _rows(vectors):
-    """A Dr.Jit three-vector as a ``(V, 3)`` numpy array (one strided copy per component)."""
-    out = np.empty((dr.width(vectors), 3), np.float32)
-    for k in range(3):
-        out[:, k] = vectors[k].numpy()
-    return out
 
 
 def _collapsed(positions, faces):
