@@ -189,6 +189,17 @@ def normal_scale(control_points) -> np.ndarray:
     return np.linalg.norm(hi - lo, axis=1)
 
 
+def net_diagonal(P):
+    """:func:`normal_scale` in a kernel: the bounding-box diagonal of each lane's 16 control
+    points ``P`` (Dr.Jit three-vectors), with the same operations (exact min / max, then
+    ``(dx² + dy²) + dz²``), so the same value as numpy's."""
+    lo = hi = P[0]
+    for point in P[1:]:
+        lo, hi = dr.minimum(lo, point), dr.maximum(hi, point)
+    d = hi - lo
+    return dr.sqrt((d.x * d.x + d.y * d.y) + d.z * d.z)
+
+
 def split_curve(c0, c1, c2, c3):
     """De Casteljau at ``t = 1/2``: the Bernstein coefficients of both halves of a cubic.
 

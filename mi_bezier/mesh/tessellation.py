@@ -399,8 +399,14 @@ def _triangulate(cp, leaves, sl, first, last, edges, breakpoints):
     bp -= np.int32(first)
     depth = _grid_depth(leaves.patch_depth[first:last], bp, t)
     uniform = np.bincount(p, minlength=last - first) == np.int64(4) ** depth
-    parts = [_uniform_topology(np.flatnonzero(uniform).astype(np.int32), depth[uniform])]
-    if not uniform.all():
+    parts = []
+    if uniform.any():
+        parts.append(_uniform_topology(np.flatnonzero(uniform).astype(np.int32),
+                                       depth[uniform]))
+    if not uniform.any():
+        parts.append(_adaptive_topology(p, leaves.uv_min[sl], leaves.depth[sl],
+                                        leaves.patch_depth[first:last], bp, bU, bV, t))
+    elif not uniform.all():
         adaptive = np.flatnonzero(~uniform).astype(np.int32)
         compact = np.cumsum(~uniform, dtype=np.int32) - np.int32(1)  # run patch -> adaptive
         keep, on = ~uniform[p], ~uniform[bp]
@@ -729,7 +735,7 @@ def _sort_with_payload(keys, bits, payload, keep_keys=False):
 
 def _vertex_inputs(cp, first, last, p, U, V, edges):
     """The numpy inputs of :func:`_vertex_attributes` for vertices ``(p, U, V)`` of patches
-    ``first:last``: the run's float64 control points and normal scales, the vertices, and the
+    ``first:last``: the run's float64 control points, the vertices, and the
     canonical curves of the patch edges they lie on with their parameters along them."""
     run = cp.chunk(first, last)
 
@@ -749,11 +755,11 @@ def _vertex_inputs(cp, first, last, p, U, V, edges):
     T[edge] = edges.canonical_parameter(4 * first + row, np.where(e % 2 == 0, Ue, Ve))
     if curves.size == 0:
         curves = np.zeros((1, 4, 3))                    # nothing reads it; no empty buffer
-    return (run, p.astype(np.uint32), U.astype(np.uint32), V.astype(np.uint32),
-            patch_math.normal_scale(run), curves, curve, T)
+    return (run, p.astype(np.uint32), U.astype(np.uint32), V.astype(np.uint32), curves, curve,
+            T)
 
 
-def _vertex_attributes(run, p, U, V, scale, curves, curve, T, faces):
+def _vertex_attributes(run, p, U, V, curves, curve, T, faces):
     """float32 positions and normals of a run's vertices from :func:`_vertex_inputs`, and
     which of its ``(F, 3)`` ``faces`` collapse: a function, to call once the kernel, launched
     now, may be done, that writes them into two ``(V, 3)`` numpy arrays and returns an
@@ -769,7 +775,7 @@ def _vertex_attributes(run, p, U, V, scale, curves, curve, T, faces):
     backend = array_module()
     Float, UInt32 = backend.Float64, backend.UInt32
     inputs = (backend_array(Float, run), backend_array(UInt32, p), backend_array(UInt32, U),
-              backend_array(UInt32, V), backend_array(Float, scale))
+              backend_array(UInt32, V))
     positions, normals, degenerate, collapsed = _evaluate(
         *inputs, backend_array(Float, curves), backend_array(UInt32, curve),
         backend_array(UInt32, T), backend_array(UInt32, faces))
@@ -782,22 +788,21 @@ def _vertex_attributes(run, p, U, V, scale, curves, curve, T, faces):
                 out[:, k] = vectors[k].numpy()
         poles = dr.compress(degenerate)
         if dr.width(poles):
-            buffer, patch, U, V, scale = inputs
+            buffer, patch, U, V = inputs
             n = _pole_normals(buffer, dr.gather(UInt32, patch, poles),
-                              dr.gather(UInt32, U, poles), dr.gather(UInt32, V, poles), scale)
+                              dr.gather(UInt32, U, poles), dr.gather(UInt32, V, poles))
             normals_out[poles.numpy()] = n.numpy().T
         return collapsed.numpy()
     return evaluated
 
 
 @frozen
-def _evaluate(buffer, patch, U, V, scale, curves, curve, T, faces):
+def _evaluate(buffer, patch, U, V, curves, curve, T, faces):
     """The kernel of :func:`_vertex_attributes` (frozen: traced once, replayed per run).
 
     Args:
         buffer: the run's control points (flat, :mod:`~mi_bezier.core.patches` layout).
         patch: each vertex's patch in the run; ``U, V``: its integer parameters.
-        scale: each patch's :func:`~mi_bezier.core.patch.normal_scale`.
         curves: flat ``(C, 4, 3)`` canonical curves; ``curve``, ``T``: each edge vertex's
             curve and integer parameter along it.
         faces: flat ``(F, 3)`` vertex numbers of the run's triangles.
@@ -812,7 +817,7 @@ def _evaluate(buffer, patch, U, V, scale, curves, curve, T, faces):
     P = patches.gather(Array3, buffer, patch)
     u, v = Float(U) * (1.0 / UV_SCALE), Float(V) * (1.0 / UV_SCALE)
     S, S_u, S_v = patch_math.evaluate(P, u, v)
-    n, degenerate = patch_math.regular_normal(S_u, S_v, dr.gather(Float, scale, patch))
+    n, degenerate = patch_math.regular_normal(S_u, S_v, patch_math.net_diagonal(P))
     on_u, on_v = (U == 0) | (U == UV_SCALE), (V == 0) | (V == UV_SCALE)
     edge = on_u ^ on_v
     c = patches.gather_packets(Array3, curves, curve, 4, edge)
@@ -823,14 +828,14 @@ def _evaluate(buffer, patch, U, V, scale, curves, curve, T, faces):
     return position, backend.Array3f(n), degenerate, _collapsed(position, faces)
 
 
-def _pole_normals(buffer, patch, U, V, scale):
+def _pole_normals(buffer, patch, U, V):
     """float32 :func:`~mi_bezier.core.patch.normal` (limit normals) of vertices ``(patch, U,
     V)`` (the few lanes :func:`_evaluate` marks)."""
     backend = array_module()
     Float = type(buffer)
     P = patches.gather(backend.Array3f64, buffer, patch)
     u, v = Float(U) * (1.0 / UV_SCALE), Float(V) * (1.0 / UV_SCALE)
-    _, _, _, n = patches.surface(P, u, v, dr.gather(Float, scale, patch))
+    _, _, _, n = patches.surface(P, u, v, patch_math.net_diagonal(P))
     return backend.Array3f(n)
 
 
