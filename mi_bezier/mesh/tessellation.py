@@ -26,17 +26,21 @@ positions evaluated once from one canonical copy of the curve, so both sides agr
 Memory follows the output: the control points are read in float64 one run of patches at a
 time (float32 input, such as the shape's parameter, is never copied whole; see
 :class:`~mi_bezier.core.patches.ControlPoints`), the subdivision keeps its leaves only
-(:func:`~mi_bezier.core.subdivision.subdivide_leaves`), a first pass records the breakpoints
-of shared patch edges (:class:`~mi_bezier.core.edges.SharedBreakpoints`), and the triangles
-are then built run by run of patches, :data:`RUN_LEAVES` leaves at a time.
+(:func:`~mi_bezier.core.subdivision.subdivide_leaves`), the breakpoints of shared patch edges
+are recorded as it goes (:class:`~mi_bezier.core.edges.SharedBreakpoints`), and the triangles
+are then built run by run of patches, :data:`RUN_LEAVES` leaves at a time, each run copied
+into the mesh arrays as soon as it is ready (:class:`_Assembly`).
 
-Time: the runs' topology (numpy, which releases the GIL) is built on
-:data:`TOPOLOGY_WORKERS` threads, a few runs ahead, while the calling thread launches each
-run's vertex kernel (Dr.Jit, on its own threads) and reads back the previous one; the edge
-grouping runs beside the subdivision. Every run is computed the same way whichever thread
-builds it, and runs are joined in order, so the mesh does not depend on the threads.
+Time: the edge grouping and the breakpoints (numpy, which releases the GIL) run on a pool of
+:data:`TOPOLOGY_WORKERS` threads beside the subdivision (mostly Dr.Jit); then the runs'
+topology is built on the pool, a few runs ahead, while the calling thread launches each
+run's vertex kernel (Dr.Jit, on its own threads) and reads back the previous one. Every run is
+computed the same way whichever thread builds it, and runs are joined in order, so the mesh
+does not depend on the threads.
 
-Inside a run the vertices are numbered in the order of their ``(patch, v, u)``: the vertices
+Inside a run, uniform patches (every leaf at the depth of the patch's finest vertex: their
+vertices are their whole grid) take their triangles from a template per depth. For the
+others the vertices are numbered in the order of their ``(patch, v, u)``: the vertices
 strictly inside a horizontal leaf edge are then exactly those numbered between its two corners,
 and likewise in ``(patch, u, v)`` order for vertical edges, so T-junctions are found without any
 search. (The order of the leaves inside a run, which the subdivision's batch width decides, only
