@@ -137,11 +137,14 @@ class BezierShapeBase:
 
         mi.Mesh.__init__(self, props.id() or "bezier", mesh.positions.shape[0], mesh.faces.shape[0],
                          props, True, True)
-        fill_mesh_buffers(self, mesh)
         # The patch of each triangle as a mesh attribute (for the ``mesh_attribute`` texture).
         # It also keeps Mitsuba's scene loader from merging this shape with other meshes of
         # the same material into a plain mesh (it merges only meshes without attributes).
-        self.add_attribute(PATCH_ATTRIBUTE, 1, mesh.face_patch_index.astype(np.float32))
+        # ``add_attribute`` takes a Python sequence, converted element by element (1.2 s for
+        # 5 M faces from a numpy array): it gets a list of one repeated float, and the values
+        # come with the other buffers.
+        self.add_attribute(PATCH_ATTRIBUTE, 1, [0.0] * mesh.faces.shape[0])
+        fill_mesh_buffers(self, mesh, {PATCH_ATTRIBUTE: mesh.face_patch_index.astype(np.float32)})
 
         #: The :class:`~mi_bezier.mesh.tessellation.Tessellation` behind the triangles.
         self.tessellation = mesh
@@ -488,18 +491,22 @@ def _surface_at_vertices(shape, tessellation, weld):
     return dr.gather(mi.Point3f, S, positions), dr.gather(mi.Normal3f, mi.Normal3f(n), normals)
 
 
-def fill_mesh_buffers(mesh, tessellation) -> None:
+def fill_mesh_buffers(mesh, tessellation, attributes=None) -> None:
     """Copy a :class:`~mi_bezier.mesh.tessellation.Tessellation` into the buffers of a
-    ``mi.Mesh``.
+    ``mi.Mesh`` (Dr.Jit maps the numpy arrays; one ``parameters_changed``).
 
     The mesh must have been created with matching vertex and face counts (and with vertex
     normals and texture coordinates, if it is to carry them).
+
+    Args:
+        attributes: ``{name: values}`` of mesh attributes (added before) to set as well.
     """
     params = mi.traverse(mesh)
     for key, values in (("vertex_positions", tessellation.positions),
                         ("faces", tessellation.faces),
                         ("vertex_normals", tessellation.normals),
-                        ("vertex_texcoords", tessellation.texcoords)):
+                        ("vertex_texcoords", tessellation.texcoords),
+                        *(attributes or {}).items()):
         if key in params:
             params[key] = type(params[key])(values.reshape(-1))  # the variant's buffer type
     params.update()
