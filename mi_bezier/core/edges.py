@@ -140,10 +140,9 @@ class PatchEdges:
     def canonical_curves(self, rows) -> np.ndarray:
         """``(K, 4, 3)`` control points of the edges ``rows``, read in canonical direction."""
         rows = np.asarray(rows, dtype=np.int64)
-        point = _EDGE_POINTS[rows % 4]                        # (K, 4): 4 i + j along the edge
-        reverse = self.reversed[rows]
-        point[reverse] = point[reverse, ::-1]
-        point += 16 * (rows // 4)[:, None]
+        # (K, 4): the points 4 i + j along the edge, read backwards where it is reversed.
+        point = _CANONICAL_POINTS[(rows & 3) + 4 * self.reversed[rows]]
+        point += 16 * (rows >> 2)[:, None]
         return self._source.points(point)
 
     def group_curves(self, groups) -> np.ndarray:
@@ -231,6 +230,8 @@ SLICE_PATCHES = 1 << 13
 
 #: Control points ``4 i + j`` along each edge, in the direction of its parameter.
 _EDGE_POINTS = np.array([[0, 4, 8, 12], [12, 13, 14, 15], [3, 7, 11, 15], [0, 1, 2, 3]])
+#: The same, row ``e + 4``: read backwards.
+_CANONICAL_POINTS = np.concatenate([_EDGE_POINTS, _EDGE_POINTS[:, ::-1]])
 #: The same as columns of a patch's 48 numbers: edge ``e``'s 12 coordinates.
 _EDGE_COLUMNS = (3 * _EDGE_POINTS[:, :, None] + np.arange(3)).reshape(4, 12)
 #: Columns of an edge's 12 coordinates read backwards.
@@ -240,8 +241,13 @@ _BACKWARDS = (3 * np.arange(3, -1, -1)[:, None] + np.arange(3)).reshape(12)
 def _edge_rows(cp):
     """``(12, 4n)`` boundary curves of ``n`` patches, coordinates major, column
     ``4 * patch + e``, ``-0.0`` as ``0.0`` (equal values must give equal digests)."""
-    rows = cp.reshape(cp.shape[0], 48)[:, _EDGE_COLUMNS].reshape(-1, 12)
-    columns = np.ascontiguousarray(rows.T)
+    n = cp.shape[0]
+    flat = cp.reshape(n, 48)
+    columns = np.empty((12, 4 * n))
+    placed = columns.reshape(12, n, 4)
+    for e in range(4):          # 48 strided copies: twice as fast as a gather and a transpose
+        for c in range(12):
+            placed[c, :, e] = flat[:, _EDGE_COLUMNS[e, c]]
     columns += 0.0
     return columns
 
