@@ -7,7 +7,7 @@ For each target of the exact backend, in one process on the same machine:
 - shadow rays: ``ExactIntersector.test`` vs Embree's ``scene.ray_test`` on rays spawned from
   the exact hits (``si.spawn_ray_to`` a point light, ``si.spawn_ray`` in random directions);
 - memory: bytes the exact backend keeps vs the default mesh's buffers (positions, normals, uv,
-  faces);
+  faces), also for a 40,000-patch grid of tori (memory and build only), and bytes per leaf;
 - build: exact build time vs tessellation time (warm), per model;
 - rendering: ``exact_path`` vs ``path`` on ``scenes/teapot.xml`` and ``scenes/showcase.xml``.
 
@@ -91,6 +91,7 @@ def model_row(name, cp, rays, runs, fine_flatness, light=None):
     scene = mi.load_dict({"type": "scene", "m": plain_mesh(tess, "m")})
     out = dict(name=name, patches=len(cp), triangles=tess.faces.shape[0],
                leaves=[X.leaf_count for X in exact],
+               per_leaf=[X.memory_bytes / X.leaf_count for X in exact],
                flatness=[X.tree.leaf_flatness for X in exact],
                memory=[X.memory_bytes / mesh_bytes(tess) for X in exact],
                build=[t / t_tess for t in t_build], t_build=t_build, t_tess=t_tess, rays={},
@@ -136,15 +137,27 @@ def print_rows(rows, fine_flatness):
     print("\nMemory and build (exact / mesh) of the default tree (its leaf_flatness chosen by "
           f"the build: {fine_flatness} where the fine tree is small, else {COARSE_FLATNESS}) and "
           "of the other criterion; targets: memory <= 0.1, build <= 0.2")
-    print(f"{'model':<14} {'flatness':>8} {'leaves':>9} {'memory':>7} {'build':>6} | "
-          f"{'flatness':>8} {'leaves':>9} {'memory':>7} {'build':>6}")
+    print(f"{'model':<14} {'flatness':>8} {'leaves':>9} {'B/leaf':>6} {'memory':>7} {'build':>6} | "
+          f"{'flatness':>8} {'leaves':>9} {'B/leaf':>6} {'memory':>7} {'build':>6}")
     for r in rows:
         print(f"{r['name']:<14} " + " | ".join(
-            f"{r['flatness'][k]:>8} {r['leaves'][k]:>9} {r['memory'][k]:>7.3f} "
-            f"{r['build'][k]:>6.2f}" for k in (0, 1)))
+            f"{r['flatness'][k]:>8} {r['leaves'][k]:>9} {r['per_leaf'][k]:>6.1f} "
+            f"{r['memory'][k]:>7.3f} {r['build'][k]:>6.2f}" for k in (0, 1)))
     print("build: exact build s (default, other) / tessellation s = "
           + ", ".join(f"{r['name']} {r['t_build'][0]:.2f}, {r['t_build'][1]:.2f} / "
                       f"{r['t_tess']:.2f}" for r in rows))
+
+
+def memory_row(name, cp, runs):
+    """Memory and build ratios of the default tree only (no rays): for models too large to
+    trace in the scorecard's time."""
+    t_tess = seconds(lambda: tessellate(cp, default_max_error(cp)), runs)
+    t_build = seconds(lambda: ExactIntersector(cp), runs)
+    tess = tessellate(cp, default_max_error(cp))
+    X = ExactIntersector(cp)
+    return dict(name=name, flatness=X.tree.leaf_flatness, leaves=X.leaf_count,
+                per_leaf=X.memory_bytes / X.leaf_count,
+                memory=X.memory_bytes / mesh_bytes(tess), build=t_build / t_tess)
 
 
 def light_above(lo, hi):
@@ -206,6 +219,10 @@ def main():
           "shadow rays: ExactIntersector.test vs scene.ray_test, spawned from the exact hits "
           "of the first ray set")
     print_rows(rows, args.fine)
+    if not args.quick:
+        r = memory_row("tori-40k", models.grid_of(models.torus(), 2500), args.runs)
+        print(f"{r['name']:<14} {r['flatness']:>8} {r['leaves']:>9} {r['per_leaf']:>6.1f} "
+              f"{r['memory']:>7.3f} {r['build']:>6.2f}   (default tree only, no rays)")
 
     print("\nRendering: exact_path / path (target <= 1.5)")
     spp = 4 if args.quick else 16

@@ -122,6 +122,31 @@ def leaf_paths(tree):
     return paths, reached
 
 
+def obb_bounds(tree, float32_axes=False):
+    """Each leaf's oriented box decoded from its record, independently of the build's code:
+    axes ``(L, 3, 3)`` (in float64, or computed in float32 as the kernel does) and the low and
+    high bounds ``(L, 3)``, the high ones as the lower of the two float32 roundings of
+    ``fma(width, diagonal / 252, low)``."""
+    rec = tree.leaf_records
+    dt = np.float32 if float32_axes else np.float64
+    codes = (rec[:, 4, None] >> (10 * np.arange(3, dtype=np.uint32))) & 1023
+    n = (codes.astype(dt) * dt(2.0 / 1023.0) - dt(1.0))
+    s = ((rec[:, 3] >> 24) & 255).astype(dt) * dt(2.0 / 255.0) - dt(1.0)
+    sign = np.where(n[:, 2] >= 0, dt(1.0), dt(-1.0))
+    a = dt(-1.0) / (sign + n[:, 2])
+    b = n[:, 0] * n[:, 1] * a
+    b1 = np.stack([n[:, 0] * n[:, 0] * a * sign + dt(1.0), sign * b, -sign * n[:, 0]], axis=1)
+    b2 = np.stack([b, n[:, 1] * n[:, 1] * a + sign, -n[:, 1]], axis=1)
+    a1 = (b1 + s[:, None] * b2) / np.sqrt(s * s + dt(1.0))[:, None]
+    axes = np.stack([a1, np.cross(n, a1), n], axis=1).astype(np.float64)
+    low = rec[:, 5:8].view(np.float32)
+    step = tree.leaf_diagonal * np.float32(1.0 / 252.0)
+    widths = ((rec[:, 3, None] >> (8 * np.arange(3, dtype=np.uint32))) & 255)
+    fused = (widths * step[:, None].astype(np.float64) + low).astype(np.float32)
+    apart = widths.astype(np.float32) * step[:, None] + low
+    return axes, low.astype(np.float64), np.minimum(fused, apart).astype(np.float64)
+
+
 def tree_leaf_keys(tree):
     leaves = tree.leaves
     return [(int(p), int(u), int(v), int(d)) for p, (u, v), d in
@@ -134,19 +159,21 @@ def tree_leaf_keys(tree):
 @pytest.mark.parametrize("leaf_flatness", [0.05, 0.2])
 def test01_leaves_are_the_reference_sub_patches(name, leaf_flatness):
     """The leaves are exactly the sub-patches of the float64 reference subdivision (patch,
-    corner, depth), each once; the header holds their parameter square and diagonal."""
+    corner, depth), each once; the record holds their parameter square and their diagonal,
+    rounded up by at most the oriented box's pads (``2e-3`` of it and ``2e-5`` of the
+    coordinates' magnitude)."""
     cp = MODELS[name]()
     tree = build_tree(cp, leaf_flatness)
     reference = reference_leaves(cp, leaf_flatness)
     keys = tree_leaf_keys(tree)
     assert len(keys) == len(set(keys)) == tree.leaf_count
     assert set(keys) == set(reference)
-    header = tree.leaf_header.reshape(-1, 4).astype(np.float64)
     nets = np.stack([reference[k] for k in keys]).reshape(-1, 16, 3)
     diag = np.linalg.norm(nets.max(1) - nets.min(1), axis=1)
-    np.testing.assert_allclose(header[:, 3], diag, rtol=1e-6)
-    size = (UV_SCALE >> tree.leaves.depth) / UV_SCALE
-    np.testing.assert_array_equal(header[:, 2], size)
+    scale = np.abs(nets).max(axis=(1, 2))
+    stored = tree.leaf_diagonal.astype(np.float64)
+    assert np.all(stored >= diag)
+    assert np.all(stored <= (1.0 + 2.01e-3) * diag + 2.01e-5 * scale)
     # Leaves ordered by patch (a patch's leaves, and its nodes, lie together).
     assert np.all(np.diff(tree.leaf_patch.astype(np.int64)) >= 0)
 
@@ -162,19 +189,29 @@ def test02_boxes_contain_the_leaf_control_points(name, leaf_flatness):
     paths, reached = leaf_paths(tree)
     assert np.all(reached == 1)
     depth = tree.leaves.depth
-    obb = tree.leaf_obb.reshape(-1, 3, 4).astype(np.float64)
-    for k, key in enumerate(tree_leaf_keys(tree)):
+    keys = tree_leaf_keys(tree)
+    for k, key in enumerate(keys):
         pts = reference[key].reshape(16, 3)
         # The quadtree above the leaf has one box per level, the top tree at least one.
         assert len(paths[k]) >= depth[k] + 1
         for lo, hi in paths[k]:
             assert np.all(pts >= lo) and np.all(pts <= hi), (key, lo, hi)
-        a1, a2 = obb[k, 0, :3], obb[k, 1, :3]
-        axes = np.stack([a1, a2, np.cross(a1, a2)])        # as the kernel builds them
-        proj = pts @ axes.T
-        low = np.array([obb[k, 0, 3], obb[k, 1, 3], obb[k, 2, 2]])
-        high = np.array([obb[k, 2, 0], obb[k, 2, 1], obb[k, 2, 3]])
-        assert np.all(proj >= low) and np.all(proj <= high), key
+    # Flat leaves keep oriented boxes (and only they, by default).
+    assert tree.oriented_boxes == (tree.curvature <= build.NEWTON_FLATNESS)
+    if tree.oriented_boxes:
+        check_oriented_boxes(tree, np.stack([reference[k] for k in keys]))
+
+
+def check_oriented_boxes(tree, nets):
+    """Every leaf's control points (``nets``, float64) lie in its oriented box as decoded by
+    :func:`obb_bounds`, along the float64 axes and along the kernel's float32 ones."""
+    pts = nets.reshape(-1, 16, 3)
+    for float32_axes in (False, True):
+        axes, low, high = obb_bounds(tree, float32_axes)
+        proj = np.einsum("lpc,lkc->lpk", pts, axes)
+        bad = np.flatnonzero(np.any(proj < low[:, None], axis=(1, 2))
+                             | np.any(proj > high[:, None], axis=(1, 2)))
+        assert bad.size == 0, (float32_axes, bad[:5])
 
 
 @pytest.mark.parametrize("name", ["teapot", "torus", "vase"])
@@ -198,7 +235,7 @@ def test04_runs_and_batches_do_not_change_the_tree(monkeypatch):
     monkeypatch.setattr(build, "NET_BATCH", 24)
     pieces = build_tree(cp)
     assert tree_leaf_keys(pieces) == tree_leaf_keys(whole)
-    for name in ("leaf_header", "leaf_obb", "leaf_patch", "patch_cp"):
+    for name in ("leaf_data", "patch_cp"):
         np.testing.assert_array_equal(getattr(pieces, name), getattr(whole, name))
     _, reached = leaf_paths(pieces)
     assert np.all(reached == 1)
@@ -231,3 +268,62 @@ def test06_compatible_leaf_record_and_checked_parameters():
         build_tree(cp, max_depth=-1)
     shallow = build_tree(cp, max_depth=1)
     assert shallow.leaves.depth.max() <= 1
+
+
+def small_far_patches():
+    """Tiny curved patches far from the origin (the oriented box's pads and float32 steps are
+    at their limits there), a degenerate one (all points equal) and one at the origin."""
+    base = models.torus()[:4]
+    far = base * 1e-3 + np.array([3e4, -2e4, 1e4])
+    point = np.zeros_like(base[:1]) + np.array([1.0, 2.0, 3.0])
+    return np.concatenate([far, point, base * 1e-6])
+
+
+@pytest.mark.parametrize("leaf_flatness", [0.05, 0.2])
+def test07_oriented_boxes_conservative_at_the_limits(leaf_flatness):
+    """Quantized oriented boxes (10-bit normal, 8-bit angle and widths) hold the float64
+    control points of the reference's leaves also for tiny leaves far from the origin, a
+    degenerate patch and micro patches; the tree with boxes forced on a coarse criterion
+    holds them too, and keeps the same leaves and node boxes as the one without."""
+    cp = small_far_patches()
+    reference = reference_leaves(cp, leaf_flatness)
+    with_boxes = build_tree(cp, leaf_flatness, oriented_boxes=True)
+    without = build_tree(cp, leaf_flatness, oriented_boxes=False)
+    keys = tree_leaf_keys(with_boxes)
+    assert set(keys) == set(reference) and keys == tree_leaf_keys(without)
+    check_oriented_boxes(with_boxes, np.stack([reference[k] for k in keys]))
+    np.testing.assert_array_equal(with_boxes.node_q, without.node_q)
+    np.testing.assert_array_equal(with_boxes.leaf_records[:, :2], without.leaf_records[:, :2])
+    assert with_boxes.leaf_words == 8 and without.leaf_words == 4
+    _, reached = leaf_paths(with_boxes)
+    assert np.all(reached == 1)
+
+
+def test08_leaf_code_and_depth_cap():
+    """The leaf record's parameter square (one word: depth and corner) decodes to the
+    subdivision's, in numpy and in the kernel (exact dyadic corners and sides), down to the
+    deepest level it can name; deeper ``max_depth`` asks are capped there."""
+    import drjit as dr
+    from mi_bezier.exact import kernel
+    rng = np.random.default_rng(3)
+    depth = rng.integers(0, build.LEAF_CODE_DEPTH + 1, 500)
+    depth[:2] = (0, build.LEAF_CODE_DEPTH)
+    corner = rng.integers(0, 1 << 30, (500, 2)) % (1 << depth)[:, None]
+    corner[1] = (1 << build.LEAF_CODE_DEPTH) - 1
+    uv_min = corner << (build.UV_BITS - depth)[:, None]
+    code = build.leaf_code(uv_min, depth)
+    wide = code.astype(np.int64)
+    assert np.array_equal(wide & 15, depth)
+    assert np.array_equal(np.stack([(wide >> 4) & 0x3FFF, wide >> 18], axis=1), corner)
+    T = kernel.Types(dr.JitBackend.LLVM)
+    zero = np.zeros(code.size, np.uint32)
+    _, cell, _ = kernel._leaf_record(T, T.Array4u(zero, code, zero, zero))
+    side = 2.0 ** -depth
+    np.testing.assert_array_equal(cell.size.numpy(), side)
+    np.testing.assert_array_equal(cell.u0.numpy(), corner[:, 0] * side)
+    np.testing.assert_array_equal(cell.v0.numpy(), corner[:, 1] * side)
+    cp = teapot()
+    capped = build_tree(cp, 0.05, max_depth=30)
+    at_cap = build_tree(cp, 0.05, max_depth=build.LEAF_CODE_DEPTH)
+    np.testing.assert_array_equal(capped.leaf_data, at_cap.leaf_data)
+    np.testing.assert_array_equal(capped.node_q, at_cap.node_q)

@@ -599,3 +599,33 @@ def test19_tree_reaches_every_leaf_once(count, leaf_flatness):
     at_border = valid & ~ref["hit"] & np.any((uv < 1e-4) | (uv > 1 - 1e-4), axis=1)
     ref["ambiguous"] = ref["ambiguous"] | at_border
     compare(f"{count} patches", cp, o, d, valid, t, ref, excuse_grazing=0.01)
+
+
+@FLATNESS
+def test20_oriented_boxes_are_a_pure_cull(leaf_flatness):
+    """With or without the leaves' quantized oriented boxes (forced either way, whatever the
+    criterion), camera rays and rays spawned from their hits give the same answers, and those
+    agree with the float64 reference: the boxes only cull leaves that hold no root."""
+    cp = teapot()
+    shape = bezier_shape(cp)
+    o, d = camera_rays(cp, 6000, 20)
+    ref = reference.intersect(cp, o, d)
+    answers = []
+    for boxes in (True, False):
+        X = ExactIntersector(cp, leaf_flatness=leaf_flatness, oriented_boxes=boxes)
+        assert X.tree.oriented_boxes == boxes
+        valid, t, uv, index = trace(X, o, d)
+        compare(f"teapot, oriented boxes {boxes}", cp, o, d, valid, t, ref, excuse_grazing=0.01)
+        ray = mi.Ray3f(mi.Point3f(*o[valid].T.astype(np.float32)),
+                       mi.Vector3f(*d[valid].T.astype(np.float32)))
+        si = shape.ray_intersect(ray)
+        w = np.random.default_rng(21).normal(size=(int(valid.sum()), 3))
+        spawned = si.spawn_ray(mi.Vector3f(*(w / np.linalg.norm(w, axis=1)[:, None]).T
+                                           .astype(np.float32)))
+        shadow = X.test(spawned).numpy()
+        answers.append((valid, t, index, shadow))
+    (v1, t1, i1, s1), (v2, t2, i2, s2) = answers
+    np.testing.assert_array_equal(v1, v2)
+    np.testing.assert_array_equal(i1[v1], i2[v1])
+    np.testing.assert_allclose(t1[v1], t2[v1], rtol=1e-6)
+    np.testing.assert_array_equal(s1, s2)

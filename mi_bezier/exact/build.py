@@ -23,9 +23,15 @@ Layout of the arrays of a :class:`Tree`:
   :data:`LEAF_BIT` is a leaf, :data:`EMPTY` an unused slot. The quadtree nodes come first, run
   by run of patches, each patch's nodes in depth-first (preorder) order; the top tree follows,
   its root is :attr:`Tree.root`.
-- ``leaf_header``: ``(u0, v0, size, diagonal)``; ``leaf_obb``: the padded oriented box
-  (:func:`_leaf_obbs`, 12 floats); ``leaf_patch``: the patch. Leaves are ordered by patch,
-  and inside a patch along the Z-order curve of their ``(u, v)`` (siblings are adjacent).
+- ``leaf_data``: one record per leaf, :attr:`Tree.leaf_words` words (16 or 32 bytes, read as
+  aligned 4-word packets). Words 0-3: the patch, the parameter square packed in one word
+  (:func:`leaf_code`: depth, and the corner in units of the side), the bounding-box diagonal
+  rounded up (float32; it sizes the root tolerance and the box's width steps) and the oriented
+  box's three widths and in-plane angle (8 bits each). Words 4-7, only where the tree keeps
+  oriented boxes (:attr:`Tree.oriented_boxes`, flat leaves): the box's normal (3 x 10 bits) and
+  its three low bounds (float32). See :func:`_leaf_words` and :func:`obb_axes`. Leaves are
+  ordered by patch, and inside a patch along the Z-order curve of their ``(u, v)`` (siblings
+  are adjacent).
 - ``patch_cp``: the patches in the layout of :mod:`mi_bezier.core.patches`; ``patch_scale``:
   their :func:`~mi_bezier.core.patch.normal_scale`.
 """
@@ -60,6 +66,17 @@ COARSE_FLATNESS = 0.2
 FINE_TREE_BUDGET = 32 << 20
 #: Deepest subdivision level of the leaves.
 DEFAULT_MAX_DEPTH = 10
+#: Deepest leaf level a leaf record can name (:func:`leaf_code`: 4 bits of depth, 14 of each
+#: corner coordinate); deeper ``max_depth`` asks are capped here.
+LEAF_CODE_DEPTH = 14
+#: Words of a leaf record without (``LEAF_WORDS``) and with (``LEAF_WORDS + OBB_WORDS``) an
+#: oriented box.
+LEAF_WORDS = 4
+OBB_WORDS = 4
+#: Width steps of an oriented box: its extent along an axis is ``code * diagonal / OBB_STEPS``
+#: (codes up to 255: the extent is at most the rounded-up diagonal times the axis' length,
+#: which the 10-bit normal leaves within 0.4 % of 1).
+OBB_STEPS = 252.0
 #: Deepest split of a leaf, during traversal, where the ray may meet it more than once (at
 #: most 8): sets the stack size.
 MAX_SUB_DEPTH = 5
@@ -72,8 +89,7 @@ LEAF_MASK = 0x3FFFFFFF
 EMPTY = 0xFFFFFFFF
 
 #: The arrays of a :class:`Tree` that the kernel reads (uploaded per backend).
-DEVICE_ARRAYS = ("node_q", "leaf_header", "leaf_obb", "leaf_patch", "patch_cp",
-                 "patch_scale")
+DEVICE_ARRAYS = ("node_q", "leaf_data", "patch_cp", "patch_scale")
 
 #: Leaves whose quadtrees are built at once (runs of whole patches): the working memory of
 #: the build is a few hundred bytes per leaf of a run.
@@ -112,19 +128,39 @@ class Tree:
     """
 
     node_q: np.ndarray = field(repr=False)
-    leaf_header: np.ndarray = field(repr=False)
-    leaf_obb: np.ndarray = field(repr=False)
-    leaf_patch: np.ndarray = field(repr=False)
+    leaf_data: np.ndarray = field(repr=False)
     patch_cp: np.ndarray = field(repr=False)
     patch_scale: np.ndarray = field(repr=False)
     root: int = 0
     stack_size: int = 0
     leaf_flatness: float = NEWTON_FLATNESS
     curvature: float = NEWTON_FLATNESS
+    oriented_boxes: bool = True
+
+    @property
+    def leaf_words(self) -> int:
+        """Words (uint32) of one leaf record: 8 with oriented boxes, else 4."""
+        return LEAF_WORDS + (OBB_WORDS if self.oriented_boxes else 0)
+
+    @property
+    def leaf_records(self) -> np.ndarray:
+        """``leaf_data`` as ``(L, leaf_words)`` uint32."""
+        return self.leaf_data.reshape(-1, self.leaf_words)
 
     @property
     def leaf_count(self) -> int:
-        return int(self.leaf_patch.shape[0])
+        return int(self.leaf_data.shape[0] // self.leaf_words)
+
+    @property
+    def leaf_patch(self) -> np.ndarray:
+        """``(L,)`` uint32, the patch of each leaf."""
+        return self.leaf_records[:, 0]
+
+    @property
+    def leaf_diagonal(self) -> np.ndarray:
+        """``(L,)`` float32, each leaf's bounding-box diagonal, rounded up (see
+        :func:`_leaf_words`)."""
+        return self.leaf_records[:, 2].view(np.float32)
 
     @property
     def node_count(self) -> int:
@@ -137,11 +173,11 @@ class Tree:
 
     @property
     def leaves(self) -> TreeLeaves:
-        """The leaves' sub-patches, decoded from ``leaf_header`` (exact: the corners and
-        sides are dyadic, stored exactly in float32)."""
-        header = self.leaf_header.reshape(-1, 4).astype(np.float64)
-        uv_min = np.rint(header[:, :2] * UV_SCALE).astype(np.int64)
-        depth = np.rint(-np.log2(header[:, 2])).astype(np.int64)
+        """The leaves' sub-patches, decoded from their :func:`leaf_code`."""
+        code = self.leaf_records[:, 1].astype(np.int64)
+        depth = code & 15
+        shift = UV_BITS - depth
+        uv_min = np.stack([((code >> 4) & 0x3FFF) << shift, (code >> 18) << shift], axis=1)
         return TreeLeaves(patch_index=self.leaf_patch, uv_min=uv_min, depth=depth)
 
     @property
@@ -177,6 +213,69 @@ def leaf_accept(leaf_flatness):
     return accept
 
 
+def leaf_code(uv_min, depth):
+    """A leaf's parameter square in one word: ``depth | U << 4 | V << 18`` with ``(U, V)`` the
+    lower corner in units of the side ``2**-depth`` (``depth`` at most
+    :data:`LEAF_CODE_DEPTH`).
+
+    Args:
+        uv_min: ``(L, 2)`` int64 corners in units of ``1 / UV_SCALE``.
+        depth: ``(L,)`` int64 levels.
+
+    Returns:
+        ``(L,)`` uint32.
+    """
+    shift = UV_BITS - depth
+    U, V = uv_min[:, 0] >> shift, uv_min[:, 1] >> shift
+    return (depth | (U << 4) | (V << 18)).astype(np.uint32)
+
+
+def orthonormal_basis(n, Array3):
+    """Two vectors orthogonal to ``n`` (Duff et al. 2017, branchless); orthonormal for a
+    unit ``n``, and for any ``n`` with ``n.z != 0`` the same formula, whatever the Dr.Jit
+    type ``Array3`` (float32 in the kernel, float64 in the build)."""
+    sign = dr.copysign(1.0, n.z)
+    a = -1.0 / (sign + n.z)
+    b = n.x * n.y * a
+    s = Array3(dr.fma(n.x * n.x * a, sign, 1.0), sign * b, -sign * n.x)
+    t = Array3(b, dr.fma(n.y * n.y, a, sign), -n.y)
+    return s, t
+
+
+def decode_normal(normal_word, Float, Array3):
+    """The normal of a leaf's oriented box from its word: three 10-bit codes ``c``, each
+    ``c * 2/1023 - 1`` (an odd multiple of ``1/1023``, never 0)."""
+    return Array3(*(dr.fma(Float((normal_word >> (10 * k)) & 1023), 2.0 / 1023.0, -1.0)
+                    for k in range(3)))
+
+
+def obb_axes(normal_word, angle_code, Float, Array3):
+    """The three axes of a leaf's oriented box, decoded from its codes: the normal ``n``
+    (three 10-bit codes ``c``, each ``c * 2/1023 - 1``, never 0), ``a1 = b1 + s b2`` in the
+    plane of the basis ``(b1, b2)`` of ``n`` (:func:`orthonormal_basis`), with
+    ``s = angle_code * 2/255 - 1`` (the tangent of the angle, the box being the same for
+    ``a1`` and ``a2``, any angle is one of ``[-45, 45]`` degrees), scaled by
+    ``1 / sqrt(1 + s²)``, and ``a2 = n x a1``. The axes are unit vectors only up to the
+    normal's quantization (0.2 %; the slab test needs none); the build measures the bounds
+    along the axes this decode gives (in float64) and pads them by more than the float32
+    decode differs.
+
+    Args:
+        normal_word: ``UInt32`` of the backend; angle_code: ``UInt32`` in ``[0, 255]``.
+        Float, Array3: the Dr.Jit types to decode in.
+
+    Returns:
+        ``(a1, a2, n)``.
+    """
+    n = decode_normal(normal_word, Float, Array3)
+    s = dr.fma(Float(angle_code), 2.0 / 255.0, -1.0)
+    r = dr.rsqrt(dr.fma(s, s, 1.0))
+    b1, b2 = orthonormal_basis(n, Array3)
+    a1 = Array3(dr.fma(b2.x, s, b1.x) * r, dr.fma(b2.y, s, b1.y) * r,
+                dr.fma(b2.z, s, b1.z) * r)
+    return a1, dr.cross(n, a1), n
+
+
 def _pad_boxes(lo, hi):
     """float32 boxes that contain the float64 ones, widened by a few ulps."""
     def largest(x):          # over the last axis (x, y, z): faster than a reduction
@@ -190,7 +289,7 @@ def _pad_boxes(lo, hi):
 
 
 def build_tree(control_points, leaf_flatness: float | None = None,
-               max_depth: int = DEFAULT_MAX_DEPTH) -> Tree:
+               max_depth: int = DEFAULT_MAX_DEPTH, oriented_boxes: bool | None = None) -> Tree:
     """Subdivide the patches into flat leaves and lay them out in a 4-wide box tree.
 
     Args:
@@ -199,8 +298,12 @@ def build_tree(control_points, leaf_flatness: float | None = None,
             :data:`COARSE_FLATNESS`), or ``None``: coarse leaves, or fine ones where their tree
             is estimated to fit in :data:`FINE_TREE_BUDGET` (the estimate is the coarse
             build's, so a fine build follows a cheap coarse one).
-        max_depth: deepest subdivision level (at most
-            :data:`~mi_bezier.core.subdivision.MAX_DEPTH`, deeper asks are capped there).
+        max_depth: deepest subdivision level (at most :data:`LEAF_CODE_DEPTH`, deeper asks
+            are capped there).
+        oriented_boxes: keep an oriented box per leaf (16 more bytes) for the descent's
+            cull, or ``None``: where the leaves are flat (``curvature`` at most
+            :data:`NEWTON_FLATNESS`; a curved leaf's box is loose, and measured on coarse
+            grids of tori the cull saved nothing).
 
     Returns:
         The :class:`Tree`.
@@ -211,15 +314,18 @@ def build_tree(control_points, leaf_flatness: float | None = None,
     """
     cp = patches.validate(control_points, copy=False)
     if leaf_flatness is None:
-        coarse, fine_leaves = _build_tree(cp, COARSE_FLATNESS, max_depth)
-        per_leaf = coarse.memory_bytes / max(coarse.leaf_count, 1)
-        if coarse.curvature > NEWTON_FLATNESS and fine_leaves * per_leaf <= FINE_TREE_BUDGET:
-            return _build_tree(cp, NEWTON_FLATNESS, max_depth)[0]
+        coarse, fine_leaves = _build_tree(cp, COARSE_FLATNESS, max_depth, oriented_boxes)
+        # A fine tree: its leaf records with oriented boxes, a node per three leaves, the
+        # patches as in the coarse one.
+        per_leaf = 4 * (LEAF_WORDS + OBB_WORDS) + 64 / 3
+        fine_bytes = fine_leaves * per_leaf + coarse.patch_cp.nbytes + coarse.patch_scale.nbytes
+        if coarse.curvature > NEWTON_FLATNESS and fine_bytes <= FINE_TREE_BUDGET:
+            return _build_tree(cp, NEWTON_FLATNESS, max_depth, oriented_boxes)[0]
         return coarse
-    return _build_tree(cp, leaf_flatness, max_depth)[0]
+    return _build_tree(cp, leaf_flatness, max_depth, oriented_boxes)[0]
 
 
-def _build_tree(cp, leaf_flatness, max_depth):
+def _build_tree(cp, leaf_flatness, max_depth, oriented_boxes=None):
     """:func:`build_tree` with a given criterion; also returns the estimated leaf count of a
     :data:`NEWTON_FLATNESS` tree of the same patches."""
     leaf_flatness = float(leaf_flatness)
@@ -227,6 +333,7 @@ def _build_tree(cp, leaf_flatness, max_depth):
         raise ValueError(f"leaf_flatness must be a positive number, got {leaf_flatness}")
     if int(max_depth) != max_depth or int(max_depth) < 0:
         raise ValueError(f"max_depth must be a non-negative integer, got {max_depth}")
+    max_depth = min(int(max_depth), LEAF_CODE_DEPTH)
     accept = leaf_accept(leaf_flatness)
     leaves = subdivide_leaves(cp, accept, with_bounds=True, max_depth=int(max_depth))
     N, L = cp.shape[0], leaves.count
@@ -237,14 +344,15 @@ def _build_tree(cp, leaf_flatness, max_depth):
     if L > LEAF_MASK or inner_count + top_count > LEAF_MASK:
         raise ValueError("too many sub-patches for the 30-bit node references")
 
+    curvature = min(accept.curvature, leaf_flatness)
+    if oriented_boxes is None:
+        oriented_boxes = curvature <= NEWTON_FLATNESS
+    words = LEAF_WORDS + (OBB_WORDS if oriented_boxes else 0)
     node_q = np.empty(16 * (inner_count + top_count), np.uint32)
-    leaf_header = np.empty(4 * L, np.float32)
-    leaf_obb = np.empty(12 * L, np.float32)
-    leaf_patch = np.empty(L, np.uint32)
+    leaf_data = np.empty(words * L, np.uint32)
     root_ref = np.empty(N, np.uint64)
     root_lo, root_hi = np.empty((N, 3), np.float32), np.empty((N, 3), np.float32)
-    out = dict(node_q=node_q.reshape(-1, 16), leaf_header=leaf_header.reshape(-1, 4),
-               leaf_obb=leaf_obb.reshape(-1, 12), leaf_patch=leaf_patch,
+    out = dict(node_q=node_q.reshape(-1, 16), leaf_data=leaf_data.reshape(-1, words),
                root_ref=root_ref, root_lo=root_lo, root_hi=root_hi)
     first_node = 0
     for first_patch, last_patch, sl in leaves.runs(RUN_LEAVES):
@@ -264,11 +372,11 @@ def _build_tree(cp, leaf_flatness, max_depth):
     # many levels of inner nodes as its deepest leaf's depth.
     levels = top_levels + int(leaves.patch_depth.max()) + 1
     stack_size = 3 * levels + 4 * MAX_SUB_DEPTH + 4
-    tree = Tree(node_q=node_q, leaf_header=leaf_header, leaf_obb=leaf_obb,
-                leaf_patch=leaf_patch, patch_cp=patches.flat_buffer(cp),
+    tree = Tree(node_q=node_q, leaf_data=leaf_data, patch_cp=patches.flat_buffer(cp),
                 patch_scale=patch_math.normal_scale(cp).astype(np.float32),
                 root=int(inner_count), stack_size=int(stack_size),
-                leaf_flatness=leaf_flatness, curvature=min(accept.curvature, leaf_flatness))
+                leaf_flatness=leaf_flatness, curvature=curvature,
+                oriented_boxes=bool(oriented_boxes))
     return tree, accept.fine_leaves
 
 
@@ -319,19 +427,16 @@ def _build_run(cp, leaves, first_patch, last_patch, sl, first_node, out):
     patch_index = patch[order] + first_patch
     first_leaf = sl.start
 
-    # ---- Leaves: header, oriented box, and the float32 box their parents take ----
+    # ---- Leaves: records (with oriented boxes), and the float32 box their parents take ----
     L = key.size
     lo32, hi32 = np.empty((L, 3), np.float32), np.empty((L, 3), np.float32)
-    header = out["leaf_header"][first_leaf:first_leaf + L]
-    obb = out["leaf_obb"][first_leaf:first_leaf + L]
-    out["leaf_patch"][first_leaf:first_leaf + L] = patch_index
-    header[:, 0:2] = uv_min / UV_SCALE
-    header[:, 2] = (UV_SCALE >> depth) / UV_SCALE
+    records = out["leaf_data"][first_leaf:first_leaf + L]
+    records[:, 0] = patch_index
+    records[:, 1] = leaf_code(uv_min, depth)
     for s in range(0, L, NET_BATCH):
         part = slice(s, min(L, s + NET_BATCH))
         frame = _leaf_frames(cp, patch_index[part], uv_min[part], depth[part])
-        header[part, 3] = frame["diag"]
-        obb[part] = _leaf_obbs(frame)
+        records[part, 2:] = _leaf_words(frame, records.shape[1] > LEAF_WORDS)
         lo32[part], hi32[part] = _pad_boxes(frame["lo"], frame["hi"])
 
     # ---- Quadtree nodes, bottom-up: each level's nodes grouped by fours under a parent ----
@@ -407,11 +512,11 @@ def _leaf_frames(cp, patch_index, uv_min, depth):
     its sub-patches bit for bit).
 
     Returns:
-        A dict of numpy float64 arrays: ``lo``, ``hi`` ``(B, 3)`` the axis-aligned box;
-        ``diag`` ``(B,)`` its diagonal; ``axis_u``, ``axis_w`` ``(B, 3)`` the first two axes
-        of the oriented box and ``obb_lo``, ``obb_hi`` ``(B, 3)`` the control points' extent
-        along its three axes (see :func:`_leaf_obbs`); ``scale`` ``(B,)`` the largest
-        coordinate magnitude of the control points.
+        A dict of numpy arrays: ``lo``, ``hi`` ``(B, 3)`` float64, the axis-aligned box;
+        ``diag`` ``(B,)`` its diagonal; ``normal_word``, ``angle_code`` ``(B,)`` uint32, the
+        codes of the oriented box's axes (:func:`obb_axes`) and ``obb_lo``, ``obb_hi``
+        ``(B, 3)`` the control points' extent along those decoded axes, in float64;
+        ``scale`` ``(B,)`` the largest coordinate magnitude of the control points.
     """
     backend = array_module()
     Float, Array3, UInt32 = backend.Float64, backend.Array3f64, backend.UInt32
@@ -422,7 +527,7 @@ def _leaf_frames(cp, patch_index, uv_min, depth):
         backend_array(UInt32, uv_min[:, 0].astype(np.uint32)),
         backend_array(UInt32, uv_min[:, 1].astype(np.uint32)),
         backend_array(UInt32, depth.astype(np.uint32)), int(depth.max()))
-    names = ("lo", "hi", "diag", "axis_u", "axis_w", "obb_lo", "obb_hi", "scale")
+    names = ("lo", "hi", "diag", "normal_word", "angle_code", "obb_lo", "obb_hi", "scale")
     return {name: (value.numpy().T if isinstance(value, Array3) else value.numpy())
             for name, value in zip(names, measured)}
 
@@ -453,7 +558,21 @@ def _measure_leaves(buffer, patch_index, U, V, depth, levels):
     ok = (ln > 1e-9 * dr.square(dr.maximum(diag, 1e-300))) & (lu > 0.0)
     a3 = dr.select(ok, n / dr.select(ok, ln, 1.0), Array3(0.0, 0.0, 1.0))
     a1 = dr.select(ok, e_u / dr.select(ok, lu, 1.0), Array3(1.0, 0.0, 0.0))
-    a2 = dr.cross(a3, a1)
+    # Quantized (see obb_axes): the normal to 10 bits a coordinate, then the in-plane angle
+    # of a1 in the decoded normal's basis, folded into [-45, 45] degrees, to 8 bits.
+    UInt32 = array_module().UInt32
+    codes = [UInt32(dr.clip(dr.round((a3[k] + 1.0) * 511.5), 0.0, 1023.0)) for k in range(3)]
+    normal_word = codes[0] | (codes[1] << 10) | (codes[2] << 20)
+    Float = array_module().Float64
+    b1, b2 = orthonormal_basis(decode_normal(normal_word, Float, Array3), Array3)
+    x, y = dr.dot(a1, b1), dr.dot(a1, b2)
+    steep = dr.abs(y) > dr.abs(x)                      # turn by -90 degrees
+    x, y = dr.select(steep, y, x), dr.select(steep, -x, y)
+    back = x < 0.0                                     # turn by 180 degrees
+    x, y = dr.select(back, -x, x), dr.select(back, -y, y)
+    slope = dr.select(x > 0.0, y / dr.select(x > 0.0, x, 1.0), 0.0)
+    angle_code = UInt32(dr.clip(dr.round((slope + 1.0) * 127.5), 0.0, 255.0))
+    a1, a2, a3 = obb_axes(normal_word, angle_code, Float, Array3)
     proj_lo = proj_hi = None
     scale = None
     for p in P:
@@ -464,7 +583,7 @@ def _measure_leaves(buffer, patch_index, U, V, depth, levels):
         else:
             proj_lo, proj_hi = dr.minimum(proj_lo, q), dr.maximum(proj_hi, q)
             scale = dr.maximum(scale, m)
-    return lo, hi, diag, a1, a2, proj_lo, proj_hi, scale
+    return lo, hi, diag, normal_word, angle_code, proj_lo, proj_hi, scale
 
 
 def _top_node_count(count):
@@ -687,24 +806,76 @@ def _widen_codes(q, bound, origin, step_size, step):
     return False
 
 
-def _leaf_obbs(frame):
-    """Padded oriented boxes of the leaves' control points, 12 floats each (float32,
-    rounded outwards from the float64 measures of :func:`_leaf_frames`).
+def _leaf_words(frame, oriented_boxes):
+    """Words 2.. of the leaf records (:class:`Tree`): the diagonal and, with
+    ``oriented_boxes``, the padded oriented box of the leaves' control points.
 
-    Axes: the normal of the corners' mean ``u`` and ``v`` directions, the ``u`` direction, and
-    their cross product (the world axes where those degenerate). Each row ``k < 3`` holds the
-    unit axis and the low bound along it; row 3 the three high bounds. The bounds are widened
-    by more than the leaf's root acceptance (residual tolerance, border margin), so the cull
-    drops no leaf where a root would be accepted; see the kernel's ``_obb_keep``.
+    The box's axes are the decoded ones of :func:`obb_axes` (:func:`_leaf_frames` measured the
+    control points along them, in float64). Each bound is widened by ``1e-3`` of the diagonal
+    plus ``1e-5`` of the coordinates' magnitude: more than the leaf's root acceptance
+    (residual tolerance, border margin), so the cull drops no leaf where a root would be
+    accepted, and more than the float32 decode of the axes differs from the float64 one
+    (about ``1e-7`` relative; see the kernel's ``_obb_keep``). The low bounds are stored in
+    float32, rounded down; the high ones as 8-bit widths ``w`` above them, decoded
+    ``fma(w, diagonal * (1 / OBB_STEPS), low)`` in float32: a code is taken only when both
+    roundings of that decode (fused, or product and sum rounded apart) with a spare ulp lie at
+    or above the bound. The stored diagonal is rounded up from the diagonal plus both pads (and
+    at least ``1e-30``), so every width fits its 255 codes; a rare leaf whose rounding of the
+    low bound still leaves it short doubles its stored diagonal until it fits (the diagonal
+    only sizes tolerances).
 
     Returns:
-        ``(B, 12)`` float32.
+        ``(B, 2)`` or with ``oriented_boxes`` ``(B, 6)`` uint32: the diagonal (float32 bits)
+        and the widths and angle word; then the normal word and the three low bounds.
     """
-    pad = (1e-3 * frame["diag"] + 1e-5 * frame["scale"])[:, None]
-    lo32 = np.nextafter((frame["obb_lo"] - pad).astype(np.float32), np.float32(-np.inf))
-    hi32 = np.nextafter((frame["obb_hi"] + pad).astype(np.float32), np.float32(np.inf))
-    out = np.empty((lo32.shape[0], 3, 4), np.float32)
-    out[:, 0, :3], out[:, 1, :3] = frame["axis_u"], frame["axis_w"]
-    out[:, :2, 3] = lo32[:, :2]
-    out[:, 2] = np.stack([hi32[:, 0], hi32[:, 1], lo32[:, 2], hi32[:, 2]], axis=1)
-    return out.reshape(-1, 12)
+    pad = 1e-3 * frame["diag"] + 1e-5 * frame["scale"]
+    diag = np.nextafter((frame["diag"] + 2.0 * pad).astype(np.float32), np.float32(np.inf))
+    diag = np.maximum(diag, np.float32(1e-30))          # width steps stay normal floats
+    B = diag.shape[0]
+    if not oriented_boxes:
+        return np.stack([diag.view(np.uint32), np.zeros(B, np.uint32)], axis=1)
+    lo32 = np.nextafter((frame["obb_lo"] - pad[:, None]).astype(np.float32),
+                        np.float32(-np.inf))
+    bound = frame["obb_hi"] + pad[:, None]
+    codes = np.zeros((B, 3), np.int64)
+    todo = np.arange(B)
+    for _ in range(64):
+        lo_t, bound_t = lo32[todo], bound[todo]
+        step = (diag[todo] * np.float32(1.0 / OBB_STEPS))[:, None]
+        q = np.clip(np.ceil((bound_t - lo_t) / step), 0.0, 255.0)
+        # Codes whose decode falls short step up (at most a few times, only those).
+        short = np.flatnonzero(_width_decode(q, step, lo_t) < bound_t)
+        for _ in range(4):
+            if short.size == 0:
+                break
+            row = short // 3
+            q.reshape(-1)[short] += 1.0
+            decoded = _width_decode(q.reshape(-1)[short], step[row, 0],
+                                    lo_t.reshape(-1)[short])
+            short = short[decoded < bound_t.reshape(-1)[short]]
+        fits = np.all(q <= 255.0, axis=1)
+        fits[short // 3] = False
+        codes[todo[fits]] = q[fits]
+        todo = todo[~fits]
+        if todo.size == 0:
+            break
+        diag[todo] = diag[todo] * np.float32(2.0)
+    else:
+        raise ValueError("oriented box quantization failed")
+    widths = (codes[:, 0] | (codes[:, 1] << 8) | (codes[:, 2] << 16)).astype(np.uint32)
+    out = np.empty((B, 6), np.uint32)
+    out[:, 0] = diag.view(np.uint32)
+    out[:, 1] = widths | (frame["angle_code"].astype(np.uint32) << 24)
+    out[:, 2] = frame["normal_word"]
+    out[:, 3:6] = lo32.view(np.uint32)
+    return out
+
+
+def _width_decode(q, step, lo32):
+    """The lower of the two float32 roundings of ``fma(q, step, lo32)`` (fused, or product
+    and sum rounded apart), one ulp lower still: what the kernel's decode of a high bound is
+    certain to exceed or equal, in float64."""
+    fused = (q * step.astype(np.float64) + lo32).astype(np.float32)
+    apart = q.astype(np.float32) * step + lo32
+    low = np.minimum(fused, apart)
+    return np.nextafter(low, np.float32(-np.inf)).astype(np.float64)

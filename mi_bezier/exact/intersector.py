@@ -26,6 +26,9 @@ class ExactIntersector:
         leaf_flatness: leaf criterion, or ``None`` for the default choice (see
             :func:`~mi_bezier.exact.build.build_tree`).
         max_depth: deepest subdivision level.
+        oriented_boxes: keep an oriented box per leaf for the descent's cull, or ``None``
+            for the default (where the leaves are flat; see
+            :func:`~mi_bezier.exact.build.build_tree`).
 
     Attributes:
         control_points: the ``(N, 4, 4, 3)`` float64 input.
@@ -34,9 +37,9 @@ class ExactIntersector:
     """
 
     def __init__(self, control_points, leaf_flatness: float | None = None,
-                 max_depth: int = DEFAULT_MAX_DEPTH):
+                 max_depth: int = DEFAULT_MAX_DEPTH, oriented_boxes: bool | None = None):
         self.control_points = patches.validate(control_points)
-        self.tree = build_tree(self.control_points, leaf_flatness, max_depth)
+        self.tree = build_tree(self.control_points, leaf_flatness, max_depth, oriented_boxes)
         pts = self.control_points.reshape(-1, 3)
         self.bbox_min, self.bbox_max = pts.min(0), pts.max(0)
         self._buffers = {}

@@ -8,9 +8,9 @@ tree) uploaded to one backend (:class:`Buffers`), and works on detached ``drjit.
   sorted by entry distance; a box farther than the best hit so far is skipped. A node is one
   64-byte line: its children's boxes quantized to 8 bits on the node's own grid
   (:func:`~mi_bezier.exact.build._quantize_nodes`, decoded conservatively), and the four references;
-- a leaf is first tested against its padded oriented box (:func:`_obb_keep`, 12 floats) in
-  the descent, so that most leaves whose hull misses the ray cost a descent step, not a leaf
-  step;
+- a leaf record is 16 bytes (patch, parameter square, diagonal), 32 with its padded
+  oriented box (flat leaves): that box is tested first (:func:`_obb_keep`) in the descent,
+  so that most leaves whose hull misses the ray cost a descent step, not a leaf step;
 - the loop is "while-while": lanes descend through inner nodes until each holds a leaf, then
   the costly leaf step runs with most lanes busy;
 - at a leaf, the ray is written as two planes (normals ``n1, n2`` from the direction only; the
@@ -65,7 +65,7 @@ import numpy as np
 
 from ..core import patch as patch_math
 from .build import (NEWTON_FLATNESS, DEVICE_ARRAYS, EMPTY, LEAF_BIT, LEAF_MASK,
-                    MAX_SUB_DEPTH, SUB_BIT, Tree)
+                    MAX_SUB_DEPTH, OBB_STEPS, SUB_BIT, Tree, obb_axes)
 
 #: Newton steps per leaf (quadratic convergence from a start inside a flat leaf).
 NEWTON_STEPS = 6
@@ -140,6 +140,9 @@ class Buffers:
             setattr(self, name, (T.UInt32 if array.dtype.kind == "u" else T.Float)(
                 _aligned(array)))
         self.root = tree.root
+        #: Whether the leaf records hold oriented boxes, and their size in 4-word packets.
+        self.oriented_boxes = tree.oriented_boxes
+        self.leaf_packets = tree.leaf_words // 4
         #: How deep a leaf may be split during traversal: the tree's
         #: :data:`~mi_bezier.exact.build.MAX_SUB_DEPTH`, one level deeper for each doubling of
         #: its leaves' ``curvature`` over ``NEWTON_FLATNESS`` (leaves grow like the flatness),
@@ -316,7 +319,10 @@ def _traverse(B, ray, t_max, active, any_hit, stats=None):
                     n_nodes += 1
             # A leaf fresh from the node visit, or popped in the last step.
             if ((cur & LEAF_BIT) != 0) & (cur_t <= hit.t) & ~passed:
-                passed = _obb_keep(B, cur & LEAF_MASK, ray, hit.t)
+                if B.oriented_boxes:
+                    passed = _obb_keep(B, cur & LEAF_MASK, ray, hit.t)
+                else:
+                    passed = dr.full(T.Bool, True, width)
                 proceed = passed
             if ~proceed:
                 passed = dr.zeros(T.Bool, width)
@@ -442,15 +448,21 @@ def _visit_node(B, node, ray, t_best, stack, sp):
 
 
 def _obb_keep(B, leaf, ray, t_best):
-    """Whether the ray meets the leaf's padded oriented box (:func:`_leaf_obbs`) within
-    ``[0, t_best]``: 16 floats instead of the leaf's 48 and a slab test instead of the
-    projection. The runtime margin covers float32 rounding of the dot products."""
+    """Whether the ray meets the leaf's padded oriented box
+    (:func:`~mi_bezier.exact.build._leaf_words`) within ``[0, t_best]``: two packets of the
+    leaf record instead of the leaf's 48 floats and a slab test instead of the projection.
+    The axes are decoded by :func:`~mi_bezier.exact.build.obb_axes` (unit up to 0.4 %),
+    the high bounds as ``fma(width, diagonal / OBB_STEPS, low)``; the runtime
+    margin covers float32 rounding of the dot products."""
     T = B.types
     o, dn = ray.o, ray.d
-    A1, A2, H = (dr.gather(T.Array4f, B.leaf_obb, leaf * 3 + k) for k in range(3))
-    a1, a2 = T.Array3f(A1.x, A1.y, A1.z), T.Array3f(A2.x, A2.y, A2.z)
-    axes = (a1, a2, dr.cross(a1, a2))
-    bounds = ((A1.w, H.x), (A2.w, H.y), (H.z, H.w))
+    P0, P1 = (dr.gather(T.Array4u, B.leaf_data, leaf * 2 + k) for k in range(2))
+    f = lambda w: dr.reinterpret_array(T.Float, w)                  # noqa: E731
+    axes = obb_axes(P1.x, P0.w >> 24, T.Float, T.Array3f)
+    step = f(P0.z) * (1.0 / OBB_STEPS)
+    lows = (f(P1.y), f(P1.z), f(P1.w))
+    bounds = [(lo, dr.fma(T.Float((P0.w >> (8 * k)) & 0xFF), step, lo))
+              for k, lo in enumerate(lows)]
     margin = 4e-6 * ray.o_scale
     tiny = 1e-30
     near, far = T.Float(0.0), T.Float(t_best)
@@ -477,9 +489,8 @@ def _visit_leaf(B, leaf, sub, entry_t, ray, hit, stack, stack_sub, sp, any_hit=F
     bounds the search in the children.
     """
     T = B.types
-    header = dr.gather(T.Array4f, B.leaf_header, leaf)
-    cell = LeafCell(u0=header.x, v0=header.y, size=header.z)
-    patch = dr.gather(T.UInt32, B.leaf_patch, leaf)
+    record = dr.gather(T.Array4u, B.leaf_data, leaf * B.leaf_packets)
+    patch, cell, diagonal = _leaf_record(T, record)
     # The patch's net in the ray frame, then restricted to the (sub-)leaf: leaves keep no
     # control points of their own (restriction commutes with the projection, both affine).
     X = [dr.gather(T.Array4f, B.patch_cp, patch * 12 + k) for k in range(12)]
@@ -498,7 +509,7 @@ def _visit_leaf(B, leaf, sub, entry_t, ray, hit, stack, stack_sub, sp, any_hit=F
 
     # ---- Cull: the convex hull of the projected control points must contain the ray ----
     x_lo, x_hi, y_lo, y_hi, z_lo, z_hi = q.bounds()
-    tol = RESIDUAL_RELATIVE * header.w * _fmin(rect.side, B.tolerance_side) + \
+    tol = RESIDUAL_RELATIVE * diagonal * _fmin(rect.side, B.tolerance_side) + \
         RESIDUAL_ROUNDING * (ray.o_scale + _fmax(dr.abs(z_lo), dr.abs(z_hi)))
     candidate = (x_lo <= tol) & (x_hi >= -tol) & (y_lo <= tol) & (y_hi >= -tol) & \
         (z_hi > 0.0) & (z_lo <= hit.t)
@@ -528,6 +539,18 @@ def _visit_leaf(B, leaf, sub, entry_t, ray, hit, stack, stack_sub, sp, any_hit=F
     sp = _push_children(T, split, leaf, sub, rect, q, tol, entry_t, hit.t, stack, stack_sub,
                         sp)
     return hit, sp, candidate, split
+
+
+def _leaf_record(T, record):
+    """The first packet of a leaf record: ``(patch, LeafCell, diagonal)``. The cell is
+    decoded from :func:`~mi_bezier.exact.build.leaf_code`, exactly (dyadic: the side
+    ``2**-depth`` is built from its exponent bits)."""
+    code = record.y
+    depth = code & 15
+    size = dr.reinterpret_array(T.Float, (127 - depth) << 23)
+    cell = LeafCell(u0=T.Float((code >> 4) & 0x3FFF) * size, v0=T.Float(code >> 18) * size,
+                    size=size)
+    return record.x, cell, dr.reinterpret_array(T.Float, record.z)
 
 
 @dr.syntax
