@@ -829,7 +829,11 @@ def _evaluate(buffer, patch, U, V, curves, curve, T, faces):
     on_curve = c[0] + (B1 * (c[1] - c[0]) + B2 * (c[2] - c[0]) + B3 * (c[3] - c[0]))
     corner = dr.select(U == 0, dr.select(V == 0, P[0], P[3]), dr.select(V == 0, P[12], P[15]))
     position = backend.Array3f(dr.select(on_u & on_v, corner, dr.select(edge, on_curve, S)))
-    return position, backend.Array3f(n), degenerate, _collapsed(position, faces)
+    n = backend.Array3f(n)
+    # One kernel for all vertex outputs: the collapse test's gathers would otherwise evaluate
+    # each coordinate of ``position`` in a kernel of its own, the surface three more times.
+    dr.eval(position, n, degenerate)
+    return position, n, degenerate, _collapsed(position, faces)
 
 
 def _pole_normals(buffer, patch, U, V):
