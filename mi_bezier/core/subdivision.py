@@ -328,13 +328,24 @@ class _LeafWalk:
         inner = self._decide(_numpy(measured), patch, u, v, 0)
         for piece in self._pieces(inner, 1):
             index = backend_array(self.UInt32, piece.astype(np.uint32))
-            self._walk(_select(P, index), patch[piece], u[piece], v[piece], 0)
+            self._walk(_select(P, index), None, patch[piece], u[piece], v[piece], 0)
 
-    def _walk(self, P, patch, u, v, depth):
-        """Test the children of the sub-patches ``P`` (depth ``depth``, lower corners
-        ``(u, v)``), keep the leaves, recurse into the rest (child ``4 k + c`` of node ``k``,
-        ``c = 2 s + t``)."""
-        measured = (_measure_children_bounded if self.with_bounds else _measure_children)(P)
+    def _walk(self, P, number, patch, u, v, depth):
+        """Test the children of sub-patches of depth ``depth`` (lower corners ``(u, v)``),
+        keep the leaves, recurse into the rest (child ``4 k + c`` of node ``k``,
+        ``c = 2 s + t``).
+
+        The sub-patches' nets are ``P`` (``number`` is ``None``) or the children ``number``
+        of the nodes of ``P``, made in the kernel that measures their children: a level's
+        nets are stored only where it has inner children (not, for one, the level above the
+        deepest leaves), which saves most of the memory traffic of the walk.
+        """
+        if number is None:
+            measured = (_measure_children_bounded if self.with_bounds
+                        else _measure_children)(P)
+        else:
+            measured = (_measure_grandchildren_bounded if self.with_bounds
+                        else _measure_grandchildren)(P, number)
         measured = [np.stack(part, axis=1).reshape((-1,) + part[0].shape[1:])
                     for part in zip(*(_numpy(m) for m in measured))]
         half = np.int32(UV_SCALE >> (depth + 1))
@@ -344,9 +355,11 @@ class _LeafWalk:
         u.reshape(-1, 4)[:, 2:] += half
         v.reshape(-1, 4)[:, 1::2] += half
         inner = self._decide(measured, patch, u, v, depth + 1)
-        for piece in self._pieces(inner, depth + 2):
-            index = backend_array(self.UInt32, piece.astype(np.uint32))
-            self._walk(_select_children(P, index), patch[piece], u[piece], v[piece], depth + 1)
+        if inner.size:
+            nodes = P if number is None else _select_children(P, number)
+            for piece in self._pieces(inner, depth + 2):
+                index = backend_array(self.UInt32, piece.astype(np.uint32))
+                self._walk(nodes, index, patch[piece], u[piece], v[piece], depth + 1)
 
     def _decide(self, measured, patch, u, v, depth):
         """Record the leaves among nodes ``patch, (u, v)`` of level ``depth``; return the
@@ -439,6 +452,16 @@ def _measure_children(P):
 @frozen
 def _measure_children_bounded(P):
     return [(leaf_error(Q),) + bounds(Q) for Q in _split_four(P)]
+
+
+@frozen
+def _measure_grandchildren(P, number):
+    return [(leaf_error(Q),) for Q in _split_four(_child(P, number))]
+
+
+@frozen
+def _measure_grandchildren_bounded(P, number):
+    return [(leaf_error(Q),) + bounds(Q) for Q in _split_four(_child(P, number))]
 
 
 @frozen
