@@ -536,3 +536,29 @@ def test17_uniform_patches_as_adaptive(teapot, monkeypatch):
         np.testing.assert_array_equal(a[1], b[1])
         assert a[2] == b[2]
     assert mixed >= 2
+
+
+def test18_assembly_grows_in_place(teapot, lean, monkeypatch):
+    """The mesh arrays are allocated from the first run's estimate and grown when later runs
+    need more: with almost no room reserved (growth at nearly every run) the mesh is the
+    same, bit for bit, and the arrays own their memory at their exact size."""
+    from mi_bezier.mesh import tessellation
+    lean(True)
+    max_error = 1e-3 * diagonal(teapot)
+    expected = tessellate(teapot, max_error)
+    grown = []
+    room = tessellation._Assembly._room
+
+    def counting(self, keys, rows, run):
+        before = self.out[keys[0]].shape[0] if keys[0] in self.out else None
+        room(self, keys, rows, run)
+        grown.append(before is not None and self.out[keys[0]].shape[0] != before)
+    monkeypatch.setattr(tessellation._Assembly, "MARGIN", 1e-3)
+    monkeypatch.setattr(tessellation._Assembly, "_room", counting)
+    mesh = tessellate(teapot, max_error)
+    assert sum(grown) >= 4
+    for key in ("positions", "normals", "texcoords", "faces", "face_patch_index",
+                "vertex_patch_index"):
+        array = getattr(mesh, key)
+        np.testing.assert_array_equal(array, getattr(expected, key))
+        assert array.flags.owndata and array.flags.c_contiguous
