@@ -562,3 +562,41 @@ def test18_assembly_grows_in_place(teapot, lean, monkeypatch):
         array = getattr(mesh, key)
         np.testing.assert_array_equal(array, getattr(expected, key))
         assert array.flags.owndata and array.flags.c_contiguous
+
+
+def test19_dense_grid_sized_by_the_finest_vertex(monkeypatch):
+    """The per-patch grids of the dense vertex numbering are sized by each patch's finest
+    vertex, breakpoints of deeper neighbours included. A flat one-leaf patch (the last of 16
+    in its run) beside a bumped one subdivided to depth 8 along their shared edge (the first
+    of the next run): its grid would be 257² points for one leaf and a few hundred
+    breakpoints, so its run takes the sorting numbering (sized by its leaves alone, the grids
+    had looked small), and its side of the seam still gets every breakpoint."""
+    from mi_bezier.core import subdivision
+    from mi_bezier.mesh import tessellation
+    g = np.linspace(0.0, 1.0, 4)
+    flat = np.zeros((4, 4, 3))
+    flat[..., 0], flat[..., 1] = g[:, None], g[None, :]
+    bumped = flat.copy()
+    bumped[..., 0] += 1.0
+    bumped[1:3, 1:3, 2] = 3.0
+    bumped[1, :, 2] = [0.0, 3.0, 3.0, 0.0]
+    far = [flat + [0.0, 10.0 + 2.0 * k, 0.0] for k in range(15)]
+    cp = np.stack(far + [flat, bumped])
+    chosen = []
+    for cls in (tessellation._DenseNumbering, tessellation._SparseNumbering):
+        monkeypatch.setattr(cls, "__init__", lambda self, depth, _init=cls.__init__: (
+            chosen.append((type(self).__name__, int(depth.max()), depth.size)),
+            _init(self, depth))[1])
+    walk = subdivision.subdivide_leaves
+    monkeypatch.setattr(tessellation, "subdivide_leaves", lambda cp, accept, bounds, **kw: walk(
+        cp, accept, bounds, batch_nodes=16, **kw))
+    monkeypatch.setattr(tessellation, "RUN_LEAVES", 1)
+    monkeypatch.setattr(tessellation, "RUN_PATCHES", 1)
+    mesh = tessellate(cp, 2e-4)
+    depth = int(mesh.patch_depth[16])
+    assert mesh.patch_depth[15] == 0 and depth >= 8
+    assert ("_SparseNumbering", depth, 1) in chosen      # the flat patch alone is not uniform
+    # The flat patch's side of the seam (u = 1) has a vertex at each breakpoint of the other.
+    seam = (mesh.vertex_patch_index == 15) & (mesh.texcoords[:, 0] == 1.0)
+    other = (mesh.vertex_patch_index == 16) & (mesh.texcoords[:, 0] == 0.0)
+    assert seam.sum() == other.sum() > 1 << (depth - 1)

@@ -298,10 +298,6 @@ class _InlineExecutor:
             future.set_exception(e)
         return future
 
-    @staticmethod
-    def map(function, iterable):
-        return map(function, iterable)
-
 
 class _Assembly:
     """The mesh arrays, filled run by run as each run's parts are ready.
@@ -403,22 +399,19 @@ def _triangulate(cp, leaves, sl, first, last, edges, breakpoints):
     bp -= np.int32(first)
     depth = _grid_depth(leaves.patch_depth[first:last], bp, t)
     uniform = np.bincount(p, minlength=last - first) == np.int64(4) ** depth
-    parts = []
-    if uniform.any():
-        parts.append(_uniform_topology(np.flatnonzero(uniform).astype(np.int32),
-                                       depth[uniform]))
-    if not uniform.any():
-        parts.append(_adaptive_topology(p, leaves.uv_min[sl], leaves.depth[sl],
-                                        leaves.patch_depth[first:last], bp, bU, bV, t))
-    elif not uniform.all():
+    if uniform.all():
+        parts = [_uniform_topology(np.arange(last - first, dtype=np.int32), depth)]
+    elif not uniform.any():
+        parts = [_adaptive_topology(p, leaves.uv_min[sl], leaves.depth[sl], depth, bp, bU, bV)]
+    else:
         adaptive = np.flatnonzero(~uniform).astype(np.int32)
         compact = np.cumsum(~uniform, dtype=np.int32) - np.int32(1)  # run patch -> adaptive
         keep, on = ~uniform[p], ~uniform[bp]
-        part = _adaptive_topology(
-            compact[p[keep]], leaves.uv_min[sl][keep], leaves.depth[sl][keep],
-            leaves.patch_depth[first:last][adaptive], compact[bp[on]], bU[on], bV[on], t[on])
-        faces, face_patch, vp, U, V = part
-        parts.append((faces, adaptive[face_patch], adaptive[vp], U, V))
+        faces, face_patch, vp, U, V = _adaptive_topology(
+            compact[p[keep]], leaves.uv_min[sl][keep], leaves.depth[sl][keep], depth[adaptive],
+            compact[bp[on]], bU[on], bV[on])
+        parts = [_uniform_topology(np.flatnonzero(uniform).astype(np.int32), depth[uniform]),
+                 (faces, adaptive[face_patch], adaptive[vp], U, V)]
     if len(parts) == 1:
         faces, face_patch, vp, U, Vv = parts[0]
     else:
@@ -495,14 +488,14 @@ def _grid_template(depth):
     return out
 
 
-def _adaptive_topology(p, uv_min, leaf_depth, patch_depth, bp, bU, bV, t):
+def _adaptive_topology(p, uv_min, leaf_depth, grid_depth, bp, bU, bV):
     """The triangles of arbitrary leaves: vertex numbering, T-junctions, fans.
 
     Args:
         p: ``(L,)`` int32 patch of each leaf (``0 <= p < n``); ``uv_min``, ``leaf_depth``: the
             leaves' lower corners and depths.
-        patch_depth: ``(n,)`` the deepest leaf of each patch.
-        bp, bU, bV, t: breakpoints of shared edges: patch, ``(U, V)`` and edge parameter.
+        grid_depth: ``(n,)`` int32 level of each patch's finest vertex (:func:`_grid_depth`).
+        bp, bU, bV: breakpoints of shared edges: patch and ``(U, V)``.
 
     Returns:
         ``(faces, face_patch, vertex_patch, U, V)``: ``(F, 3)`` uint32 faces indexing the
@@ -512,9 +505,9 @@ def _adaptive_topology(p, uv_min, leaf_depth, patch_depth, bp, bU, bV, t):
     U0, V0 = uv_min[:, 0].astype(np.int32), uv_min[:, 1].astype(np.int32)
     size = np.int32(UV_SCALE) >> leaf_depth.astype(np.int32)
     L = p.size
-    numbering = _DenseNumbering if _DenseNumbering.fits(patch_depth, L, bp.size) \
+    numbering = _DenseNumbering if _DenseNumbering.fits(grid_depth, L, bp.size) \
         else _SparseNumbering
-    grid = numbering(patch_depth, bp, t)
+    grid = numbering(grid_depth)
     (c00, c10, c11, c01), v_rank, v_order, vp, vU, vV = grid.number(p, U0, V0, size, bp,
                                                                     bU, bV)
     V = vp.size
@@ -615,16 +608,15 @@ class _DenseNumbering:
     FACTOR = 4
 
     @classmethod
-    def fits(cls, patch_depth, leaf_count, breakpoint_count):
-        side = (1 << patch_depth.astype(np.int64)) + 1
+    def fits(cls, grid_depth, leaf_count, breakpoint_count):
+        """Whether the grids of patches at ``grid_depth`` (their finest vertex: breakpoints
+        from deeper neighbours included) stay within :data:`FACTOR` times the entries."""
+        side = (1 << grid_depth.astype(np.int64)) + 1
         return int(np.sum(side * side)) <= cls.FACTOR * (4 * leaf_count + breakpoint_count) \
             + 4096
 
-    def __init__(self, patch_depth, bp, t):
-        depth = patch_depth.astype(np.int32)
-        if t.size:  # breakpoints from deeper neighbours refine the patch's grid
-            step = t & -t
-            np.maximum.at(depth, bp, UV_BITS - np.log2(step).astype(np.int32))
+    def __init__(self, grid_depth):
+        depth = grid_depth.astype(np.int32)
         self.shift = np.int32(UV_BITS) - depth
         self.side = (np.int32(1) << depth) + np.int32(1)
         area = self.side.astype(np.int64) ** 2
@@ -676,12 +668,10 @@ class _SparseNumbering:
     For any subdivision, however uneven; :class:`_DenseNumbering` is faster where it fits.
     """
 
-    def __init__(self, patch_depth, bp, t):
-        deepest = int(patch_depth.max(initial=0))
-        grain = int(np.bitwise_or.reduce(t, initial=UV_SCALE >> deepest))
-        self.shift = (grain & -grain).bit_length() - 1  # the finest grid step is 2**shift
+    def __init__(self, grid_depth):
+        self.shift = UV_BITS - int(grid_depth.max(initial=0))  # the finest step is 2**shift
         self.side = (UV_SCALE >> self.shift) + 1
-        self.bits = max(1, int(patch_depth.size * self.side * self.side - 1).bit_length())
+        self.bits = max(1, int(grid_depth.size * self.side * self.side - 1).bit_length())
 
     def _key(self, p, a, b):
         """Keys ordering by patch, then ``b``, then ``a`` (grid units), in 64 bits."""
