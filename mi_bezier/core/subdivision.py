@@ -230,9 +230,9 @@ def subdivide_leaves(control_points, accept, with_bounds: bool = False,
     ``accept(leaf_error(P), lo, hi, depth)``: the same de Casteljau splits, in the same order,
     so the same sub-patches bit for bit. It is walked depth first over runs of patches sized to
     yield about ``run_leaves`` leaves each, in batches of at most ``batch_nodes`` sub-patches;
-    a batch's children are measured in one kernel straight from their parents' control points,
-    and only those that are split again are stored. Only the leaves' patch, corner and depth
-    are kept. The kernels are frozen (:func:`drjit.freeze`): traced once, replayed per batch.
+    a batch's children are measured in one kernel straight from their grandparents' control
+    points (the parents' nets are made there too), and a level's nets are stored only where it
+    has inner children. Only the leaves' patch, corner and depth are kept. The kernels are frozen (:func:`drjit.freeze`): traced once, replayed per batch.
 
     Args:
         control_points: ``(N, 4, 4, 3)`` float32 or float64 control points, or a
