@@ -58,14 +58,13 @@ class PatchEdges:
         for start, _, cp in self._source.chunks(SLICE_PATCHES):
             rows = slice(4 * start, 4 * (start + SLICE_PATCHES))
             flat = _edge_rows(cp)
-            backwards = flat[_BACKWARDS]
             if first_pass:
-                self.reversed[rows] = _lexicographic_less(backwards, flat)
-                same = flat[3] == flat[0]
-                for c in range(4, 12):
-                    same &= flat[c] == flat[c % 3]
-                self.collapsed[rows] = same
-            yield rows, np.where(self.reversed[rows], backwards, flat)
+                self.reversed[rows], self.collapsed[rows] = _backwards_less(flat)
+            reverse = self.reversed[rows]
+            canonical = flat.copy()
+            for c, b in enumerate(_BACKWARDS):
+                np.copyto(canonical[c], flat[b], where=reverse)
+            yield rows, canonical
 
     def _groups(self, digest):
         """Group ids and representatives: equal digests, confirmed on the control points."""
@@ -292,13 +291,30 @@ def edge_statistics(control_points) -> dict:
                 open=int(np.sum(counts == 1)), nonmanifold=int(np.sum(counts >= 3)))
 
 
-def _lexicographic_less(a, b):
-    """Column-wise ``a < b`` in lexicographic order, for ``(12, n)`` arrays."""
-    less = np.zeros(a.shape[1], bool)
-    for c in range(a.shape[0] - 1, -1, -1):  # the first differing coordinate decides
-        x, y = a[c], b[c]
-        less = np.where(x != y, x < y, less)
-    return less
+def _backwards_less(curves):
+    """For ``(12, n)`` curves (coordinates major): whether each read backwards is
+    lexicographically less than read forwards, and whether it is collapsed to a point.
+
+    The first coordinate that differs decides; after the first one only the curves still
+    undecided are looked at (few: those whose ends coincide). A collapsed curve reads the
+    same both ways, so only those are checked for it.
+    """
+    less = np.zeros(curves.shape[1], bool)
+    open_ = np.arange(curves.shape[1])
+    for c, b in enumerate(_BACKWARDS):
+        x, y = curves[b, open_], curves[c, open_]
+        decided = x != y
+        less[open_[decided]] = x[decided] < y[decided]
+        open_ = open_[~decided]
+        if open_.size == 0:
+            break
+    collapsed = np.zeros(curves.shape[1], bool)
+    if open_.size:
+        same = np.ones(open_.size, bool)
+        for c in range(3, 12):
+            same &= curves[c, open_] == curves[c % 3, open_]
+        collapsed[open_] = same
+    return less, collapsed
 
 
 def edge_uv(row, t, dtype=np.int64):
