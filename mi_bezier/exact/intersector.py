@@ -40,8 +40,7 @@ class ExactIntersector:
                  max_depth: int = DEFAULT_MAX_DEPTH, oriented_boxes: bool | None = None):
         self.control_points = patches.validate(control_points)
         self.tree = build_tree(self.control_points, leaf_flatness, max_depth, oriented_boxes)
-        pts = self.control_points.reshape(-1, 3)
-        self.bbox_min, self.bbox_max = pts.min(0), pts.max(0)
+        self.bbox_min, self.bbox_max = patches.source(self.control_points).bounds()
         self._buffers = {}
 
     # ---- Sizes ----
