@@ -64,8 +64,9 @@ import drjit as dr
 import numpy as np
 
 from ..core import patch as patch_math
+from ..core.subdivision import aligned_empty
 from .build import (NEWTON_FLATNESS, DEVICE_ARRAYS, EMPTY, LEAF_BIT, LEAF_MASK,
-                    MAX_SUB_DEPTH, OBB_STEPS, SUB_BIT, Tree, obb_axes)
+                    MAX_SUB_DEPTH, OBB_STEPS, SUB_BIT, Tree, obb_axes, orthonormal_basis)
 
 #: Newton steps per leaf (quadratic convergence from a start inside a flat leaf).
 NEWTON_STEPS = 6
@@ -164,10 +165,7 @@ class Buffers:
 
 def _aligned(array):
     """A copy of the 1D ``array`` at a 64-byte boundary (kept alive by the view's base)."""
-    size = array.nbytes
-    raw = np.empty(size + 64, dtype=np.uint8)
-    start = -raw.ctypes.data % 64
-    view = raw[start:start + size].view(array.dtype)
+    view = aligned_empty(array.shape, array.dtype)
     view[...] = array
     return view
 
@@ -263,7 +261,7 @@ def trace(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats=None):
     length = dr.select(active, length, 1.0)
     dn = dr.select(active, d / length, T.Array3f(0, 0, 1))
     o = dr.select(active, o, 0.0)
-    n1, n2 = _orthonormal_basis(dn, T)
+    n1, n2 = orthonormal_basis(dn, T.Array3f)
     # Safe reciprocal for the slab tests: no 0 · inf = NaN.
     tiny = 1e-30
     inv_d = dr.rcp(dr.select(dr.abs(dn) < tiny, dr.copysign(tiny, dn), dn))
@@ -957,14 +955,3 @@ def _eval_final(qx, qy, qz, u, v):
             acc = row * Bu[0] if acc is None else dr.fma(row, Bu[i], acc)
         out.append(acc)
     return out
-
-
-def _orthonormal_basis(n, T):
-    """Two unit vectors orthogonal to the unit ``n`` (Duff et al. 2017, branchless)."""
-    sign = dr.copysign(1.0, n.z)
-    a = -1.0 / (sign + n.z)
-    b = n.x * n.y * a
-    s = T.Array3f(dr.fma(n.x * n.x * a, sign, 1.0), sign * b, -sign * n.x)
-    t = T.Array3f(b, dr.fma(n.y * n.y, a, sign), -n.y)
-    return s, t
-
