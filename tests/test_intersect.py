@@ -629,3 +629,79 @@ def test20_oriented_boxes_are_a_pure_cull(leaf_flatness):
     np.testing.assert_array_equal(i1[v1], i2[v1])
     np.testing.assert_allclose(t1[v1], t2[v1], rtol=1e-6)
     np.testing.assert_array_equal(s1, s2)
+
+
+def test21_replayed_queries_equal_traced_ones(variant_llvm_ad_rgb):
+    """``intersect`` and ``test`` replay a recorded kernel outside symbolic code
+    (``evaluate=True``, the default) and trace lazily with ``evaluate=False``, inside a
+    symbolic loop and on a worker thread: every way gives the same answers bit for bit, for
+    trees of different layouts called in turn (a recording of one tree must never answer for
+    another), for any number of rays, and the statistics too. Trees of one layout share one
+    frozen function."""
+    import threading
+    from mi_bezier.exact import kernel
+
+    cp = teapot()
+    trees = [ExactIntersector(cp, leaf_flatness=NEWTON_FLATNESS),
+             ExactIntersector(cp, leaf_flatness=COARSE_FLATNESS),
+             ExactIntersector(cp[:20], leaf_flatness=NEWTON_FLATNESS)]
+    for count in (1, 3000):
+        ray = _rays_in_jit_memory(*camera_rays(cp, count, 31 + count))
+        for X in trees:
+            lazy_stats, replay_stats = {}, {}
+            lazy = X.intersect(ray, True, lazy_stats, evaluate=False)
+            dr.eval(lazy, lazy_stats)         # one kernel (each .numpy() would launch its own)
+            replayed = X.intersect(ray, True, replay_stats)
+            for a, b in zip(lazy, replayed):
+                np.testing.assert_array_equal(a.numpy(), b.numpy())
+            for name in kernel.STATISTICS:
+                np.testing.assert_array_equal(lazy_stats[name].numpy(),
+                                              replay_stats[name].numpy())
+            assert lazy_stats["steps"].numpy().sum() > 0
+            np.testing.assert_array_equal(X.test(ray, evaluate=False).numpy(),
+                                          X.test(ray).numpy())
+
+    # Inside a symbolic loop (nothing may be evaluated there) and on another thread.
+    X = trees[1]
+    ray = _rays_in_jit_memory(*camera_rays(cp, 500, 5))
+    expected = X.intersect(ray)[1].numpy()
+
+    np.testing.assert_array_equal(_looped_distances(X, ray).numpy(),
+                                  2 * np.where(np.isfinite(expected), expected, 0.0))
+    out = {}
+    worker = threading.Thread(target=lambda: out.update(t=X.intersect(ray)[1].numpy()))
+    worker.start()
+    worker.join()
+    np.testing.assert_array_equal(out["t"], expected)
+
+    # Another model of a recorded layout shares its recording.
+    other = ExactIntersector(cp[4:24], leaf_flatness=NEWTON_FLATNESS)
+    layout = other.buffers(dr.JitBackend.LLVM).layout
+    assert other.tree.root != trees[2].tree.root
+    assert layout == trees[2].buffers(dr.JitBackend.LLVM).layout
+    replay = kernel._recorder(layout, False, False)
+    lazy = other.intersect(ray, evaluate=False)
+    dr.eval(lazy)
+    np.testing.assert_array_equal(other.intersect(ray)[1].numpy(), lazy[1].numpy())
+    assert kernel._recorder(layout, False, False) is replay
+
+
+def _rays_in_jit_memory(o, d):
+    """Rays from numpy arrays, copied into Dr.Jit's own memory: a lazily traced kernel reading
+    numpy's memory compiles anew for each pattern of the arrays' alignments."""
+    index = dr.arange(mi.UInt32, o.shape[0])
+    ray = mi.Ray3f(*(T(*(dr.gather(mi.Float, mi.Float(c.astype(np.float32)), index)
+                         for c in a.T)) for T, a in ((mi.Point3f, o), (mi.Vector3f, d))))
+    dr.make_opaque(ray)
+    return ray
+
+
+@dr.syntax
+def _looped_distances(X, ray):
+    """Twice the nearest hit distance of ``ray`` (0 on a miss), summed in a symbolic loop."""
+    t, i = dr.zeros(mi.Float, dr.width(ray.o)), mi.UInt32(0)
+    while i < 2:
+        valid, hit_t, _, _ = X.intersect(ray)
+        t += dr.select(valid, hit_t, 0.0)
+        i += 1
+    return t

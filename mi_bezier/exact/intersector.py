@@ -12,7 +12,7 @@ import drjit as dr
 
 from ..core import patches
 from .build import DEFAULT_MAX_DEPTH, build_tree
-from .kernel import Buffers, trace
+from .kernel import Buffers, trace, trace_evaluated
 
 
 class ExactIntersector:
@@ -70,7 +70,7 @@ class ExactIntersector:
 
     # ---- Queries ----
 
-    def intersect(self, ray, active=True, stats=None):
+    def intersect(self, ray, active=True, stats=None, evaluate=True):
         """Nearest hit of each ray with the patches (pure: no side effects).
 
         Args:
@@ -80,6 +80,11 @@ class ExactIntersector:
             active: lane mask.
             stats: ``None``, or a dict that receives per-ray traversal counts, one ``UInt32``
                 per name of :data:`~mi_bezier.exact.kernel.STATISTICS` (where the time goes).
+            evaluate: evaluate the answer now, from a recorded kernel where possible (outside
+                symbolic code, on the main thread: see
+                :func:`~mi_bezier.exact.kernel.trace_evaluated`), which saves the ~18 ms of
+                tracing a call; ``False``: traced lazily into the caller's kernel (what an
+                integrator wants).
 
         Returns:
             ``(valid, t, uv, patch_index)`` in the detached types of the rays' backend:
@@ -88,10 +93,11 @@ class ExactIntersector:
             lanes have ``uv = 0``, index 0.
         """
         B, o, d, maxt, active = self._inputs(ray, active)
-        valid, t, u, v, index = trace(B, o, d, maxt, active, False, stats)
+        run = trace_evaluated if evaluate else trace
+        valid, t, u, v, index = run(B, o, d, maxt, active, False, stats)
         return valid, t, B.types.Array2f(u, v), index
 
-    def test(self, ray, active=True, stats=None):
+    def test(self, ray, active=True, stats=None, evaluate=True):
         """Whether each ray hits any patch in ``(0, ray.maxt)`` (shadow rays); a lane stops
         at the first root it accepts, which need not be the nearest.
 
@@ -100,12 +106,14 @@ class ExactIntersector:
             active: lane mask.
             stats: ``None``, or a dict that receives per-ray traversal counts (as for
                 :meth:`intersect`).
+            evaluate: as for :meth:`intersect`.
 
         Returns:
             ``Bool`` of the rays' backend.
         """
         B, o, d, maxt, active = self._inputs(ray, active)
-        return trace(B, o, d, maxt, active, True, stats)[0]
+        run = trace_evaluated if evaluate else trace
+        return run(B, o, d, maxt, active, True, stats)[0]
 
     def surface(self, uv, patch_index, active=True):
         """Geometry on the patches at ``(u, v)`` (float32 control points).

@@ -58,6 +58,7 @@ intersection.
 from __future__ import annotations
 
 import importlib
+import threading
 from dataclasses import dataclass
 
 import drjit as dr
@@ -100,6 +101,8 @@ STATISTICS = ("steps", "nodes", "leaves", "newton", "splits")
 #: Resolution of a sub-rectangle code (:func:`_sub_rect`): 8 bits per parameter, so leaves
 #: split during traversal at most this deep.
 SUB_CODE_DEPTH = 8
+#: Stack sizes are rounded up to a multiple of this (see :attr:`Buffers.stack_size`).
+STACK_ROUNDING = 8
 
 
 class Types:
@@ -140,7 +143,6 @@ class Buffers:
             array = getattr(tree, name)
             setattr(self, name, (T.UInt32 if array.dtype.kind == "u" else T.Float)(
                 _aligned(array)))
-        self.root = tree.root
         #: Whether the leaf records hold oriented boxes, and their size in 4-word packets.
         self.oriented_boxes = tree.oriented_boxes
         self.leaf_packets = tree.leaf_words // 4
@@ -153,14 +155,66 @@ class Buffers:
         extra = int(np.ceil(np.log2(max(tree.curvature, NEWTON_FLATNESS) / NEWTON_FLATNESS)
                             - 1e-9))
         self.max_sub_depth = min(SUB_CODE_DEPTH, MAX_SUB_DEPTH + extra)
-        self.stack_size = tree.stack_size + 4 * (self.max_sub_depth - MAX_SUB_DEPTH)
+        #: Rounded up to a multiple of :data:`STACK_ROUNDING`, so that trees of about the same
+        #: depth share a kernel.
+        stack_size = tree.stack_size + 4 * (self.max_sub_depth - MAX_SUB_DEPTH)
+        self.stack_size = -(-stack_size // STACK_ROUNDING) * STACK_ROUNDING
         #: Whether leaves may be too curved for Newton (a coarse tree), refined per ray.
         self.refine = tree.curvature > NEWTON_FLATNESS
-        #: The largest (sub-)leaf side, in leaf units, that the residual tolerance grows with:
-        #: a coarse tree's leaves are about ``curvature / NEWTON_FLATNESS`` times those of
-        #: a ``NEWTON_FLATNESS`` tree (flatness grows like size), and its roots are accepted
-        #: within the tolerance of such a leaf, so a near miss is no likelier to count as a hit.
-        self.tolerance_side = min(1.0, NEWTON_FLATNESS / max(tree.curvature, 1e-30))
+        #: Values of one tree that would otherwise be literals in the kernel's code (one
+        #: kernel compiled per tree, 0.7 s each, and a recording each): ``UInt32`` words read
+        #: by the kernel, the root node (:attr:`root`) and the bits of :attr:`tolerance_side`.
+        #: A 16-word array made from numpy (not a width-1 one, which Dr.Jit would make a
+        #: literal, nor an evaluated one: the buffers may be first uploaded inside a symbolic
+        #: loop).
+        tolerance_side = min(1.0, NEWTON_FLATNESS / max(tree.curvature, 1e-30))
+        constants = np.zeros(16, np.uint32)
+        constants[0] = tree.root
+        constants[1] = np.array([tolerance_side], np.float32).view(np.uint32)[0]
+        self.constants = T.UInt32(_aligned(constants))
+
+    @property
+    def root(self):
+        """The root node (``UInt32``, width 1, read from :attr:`constants`)."""
+        return dr.gather(self.types.UInt32, self.constants, 0)
+
+    @property
+    def tolerance_side(self):
+        """The largest (sub-)leaf side, in leaf units, that the residual tolerance grows with
+        (``Float``, width 1, read from :attr:`constants`): a coarse tree's leaves are about
+        ``curvature / NEWTON_FLATNESS`` times those of a ``NEWTON_FLATNESS`` tree (flatness
+        grows like size), and its roots are accepted within the tolerance of such a leaf, so
+        a near miss is no likelier to count as a hit."""
+        return dr.reinterpret_array(self.types.Float,
+                                    dr.gather(self.types.UInt32, self.constants, 1))
+
+    #: The arrays a traversal reads: the tree's and the per-tree values.
+    ARRAYS = DEVICE_ARRAYS + ("constants",)
+    #: The fields its code depends on (see :attr:`layout`).
+    LAYOUT = ("oriented_boxes", "leaf_packets", "max_sub_depth", "stack_size", "refine")
+
+    @property
+    def layout(self) -> tuple:
+        """The backend and the :data:`LAYOUT` fields: what a recording of the traversal
+        (:func:`trace_evaluated`) is keyed on besides the types of the :data:`ARRAYS`."""
+        return (self.types.backend,) + tuple(getattr(self, name) for name in self.LAYOUT)
+
+    @property
+    def arrays(self) -> tuple:
+        """The :data:`ARRAYS`, in order."""
+        return tuple(getattr(self, name) for name in self.ARRAYS)
+
+    @classmethod
+    def from_layout(cls, layout, arrays) -> "Buffers":
+        """Buffers of the given :attr:`layout` and :attr:`arrays` (the inputs of a frozen
+        function), without a tree."""
+        other = cls.__new__(cls)
+        other.types = Types(layout[0])
+        for name, value in zip(cls.LAYOUT, layout[1:]):
+            setattr(other, name, value)
+        for name, array in zip(cls.ARRAYS, arrays):
+            setattr(other, name, array)
+        return other
 
 
 def _aligned(array):
@@ -273,6 +327,67 @@ def trace(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats=None):
             dr.select(valid, hit.v, 0.0), dr.select(valid, hit.patch, 0))
 
 
+def trace_evaluated(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats=None):
+    """:func:`trace`, replayed from a recording (:func:`drjit.freeze`; the results evaluated)
+    where it can be: outside symbolic code (loops, conditionals, calls), on the main thread.
+    Tracing the traversal in Python costs about 18 ms a call whatever the number of rays (a
+    third of the time of 512² camera rays on the teapot); a replay skips it. Elsewhere (a
+    symbolic region, where nothing may be evaluated; another thread) this is :func:`trace`.
+
+    Recordings are made per :attr:`Buffers.layout` (not per tree: trees of one layout share
+    them) and kind of query; at most :data:`REPLAY_RECORDINGS` such keys are kept.
+
+    Args and returns: as :func:`trace`.
+    """
+    if dr.flag(dr.JitFlag.SymbolicScope) or threading.current_thread() is not \
+            threading.main_thread():
+        return trace(B, o, d, maxt, active, any_hit, stats)
+    # Inputs of one width, in Dr.Jit's own memory: literals among them (a default ``maxt``,
+    # an ``active`` of True) and arrays mapped from numpy (whose alignment changes the
+    # kernel's loads) made Dr.Jit record again for many calls.
+    T = B.types
+    index = dr.arange(T.UInt32, dr.width((o, d, maxt, active)))
+    o, d = (T.Array3f(*(dr.gather(T.Float, c, index) for c in v)) for v in (o, d))
+    maxt, active = dr.gather(T.Float, maxt, index), dr.gather(T.Bool, active, index)
+    dr.make_opaque(o, d, maxt, active)
+    result, counts = _recorder(B.layout, bool(any_hit), stats is not None)(
+        B.arrays, o, d, maxt, active)
+    if stats is not None:
+        stats.update(counts)
+    return result
+
+
+#: Frozen traversals kept by :func:`trace_evaluated` (one per layout and kind of query; the
+#: least recently used is dropped), and recordings kept by each: Dr.Jit records again where
+#: it cannot prove a recording fits the inputs (rays mapped from numpy arrays of another
+#: alignment, measured; rays made by Dr.Jit replay at any width).
+REPLAY_RECORDINGS = 16
+RECORDINGS_PER_KEY = 8
+_recorders = {}
+
+
+def _recorder(layout, any_hit, with_stats):
+    """The frozen traversal for one :attr:`Buffers.layout` and kind of query: a function of
+    ``(arrays, o, d, maxt, active)`` returning ``(trace's result, counts)``.
+
+    One frozen function per key, whose inputs are Dr.Jit arrays only: Dr.Jit 1.5's
+    :func:`drjit.freeze` can miss a change of the plain Python values among its inputs
+    (measured: a changed ``bool`` after a tuple of them replayed the other recording)."""
+    key = (layout, any_hit, with_stats)
+    replay = _recorders.pop(key, None)
+    if replay is None:
+        def body(arrays, o, d, maxt, active):
+            counts = {} if with_stats else None
+            result = trace(Buffers.from_layout(layout, arrays), o, d, maxt, active, any_hit,
+                           counts)
+            return result, counts
+        replay = dr.freeze(body, limit=RECORDINGS_PER_KEY, warn_after=4 * RECORDINGS_PER_KEY)
+        while len(_recorders) >= REPLAY_RECORDINGS:
+            _recorders.pop(next(iter(_recorders)))
+    _recorders[key] = replay                 # the most recently used last
+    return replay
+
+
 @dr.syntax
 def _traverse(B, ray, t_max, active, any_hit, stats=None):
     """The symbolic traversal loop over rays in the :class:`RayFrame` ``ray``; returns
@@ -287,7 +402,7 @@ def _traverse(B, ray, t_max, active, any_hit, stats=None):
     stack = dr.alloc_local(T.UInt64, B.stack_size)
     stack_sub = dr.alloc_local(T.UInt32, B.stack_size)
     sp = dr.zeros(T.UInt32, width)
-    cur = dr.full(T.UInt32, B.root, width)
+    cur = dr.zeros(T.UInt32, width) + B.root
     cur_t = dr.zeros(T.Float, width)
     cur_sub = dr.zeros(T.UInt32, width)
     passed = dr.zeros(T.Bool, width)

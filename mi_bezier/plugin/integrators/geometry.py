@@ -94,7 +94,7 @@ class ExactGeometry:
             return si
         ray_b = mi.Ray3f(ray)
         ray_b.maxt = dr.minimum(ray.maxt, si.t)
-        valid, t, uv, patch = self.exact.intersect(ray_b, active, stats)
+        valid, t, uv, patch = self.exact.intersect(ray_b, active, stats, evaluate=False)
         valid, patch = mi.Bool(valid), mi.UInt32(patch)
         if self.patches is not None and not any(s.control_points_grad_enabled()
                                                 for s in self.beziers):
@@ -115,7 +115,7 @@ class ExactGeometry:
         active = mi.Bool(active)
         hit = self.others.ray_test(ray, active)
         if self.exact is not None:
-            hit |= mi.Bool(self.exact.test(ray, active & ~hit))
+            hit |= mi.Bool(self.exact.test(ray, active & ~hit, evaluate=False))
         return hit
 
 
