@@ -296,8 +296,9 @@ def build_tree(control_points, leaf_flatness: float | None = None,
         control_points: ``(N, 4, 4, 3)`` float64 world-space control points.
         leaf_flatness: the leaf criterion (positive; :data:`NEWTON_FLATNESS`,
             :data:`COARSE_FLATNESS`), or ``None``: coarse leaves, or fine ones where their tree
-            is estimated to fit in :data:`FINE_TREE_BUDGET` (the estimate is the coarse
-            build's, so a fine build follows a cheap coarse one).
+            is estimated to fit in :data:`FINE_TREE_BUDGET` (the estimate comes from the
+            coarse subdivision, so a fine one follows a cheap coarse one; only the leaves
+            chosen are laid out).
         max_depth: deepest subdivision level (at most :data:`LEAF_CODE_DEPTH`, deeper asks
             are capped there).
         oriented_boxes: keep an oriented box per leaf (16 more bytes) for the descent's
@@ -314,20 +315,30 @@ def build_tree(control_points, leaf_flatness: float | None = None,
     """
     cp = patches.validate(control_points, copy=False)
     if leaf_flatness is None:
-        coarse, fine_leaves = _build_tree(cp, COARSE_FLATNESS, max_depth, oriented_boxes)
-        # A fine tree: its leaf records with oriented boxes, a node per three leaves, the
-        # patches as in the coarse one.
+        coarse = _subdivide(cp, COARSE_FLATNESS, max_depth)
+        # A fine tree: its leaf records with oriented boxes, a node per three leaves, and the
+        # patches (48 floats and a normal scale each).
         per_leaf = 4 * (LEAF_WORDS + OBB_WORDS) + 64 / 3
-        fine_bytes = fine_leaves * per_leaf + coarse.patch_cp.nbytes + coarse.patch_scale.nbytes
-        if coarse.curvature > NEWTON_FLATNESS and fine_bytes <= FINE_TREE_BUDGET:
-            return _build_tree(cp, NEWTON_FLATNESS, max_depth, oriented_boxes)[0]
-        return coarse
-    return _build_tree(cp, leaf_flatness, max_depth, oriented_boxes)[0]
+        fine_bytes = coarse.accept.fine_leaves * per_leaf + cp.shape[0] * 4 * (48 + 1)
+        if coarse.accept.curvature > NEWTON_FLATNESS and fine_bytes <= FINE_TREE_BUDGET:
+            coarse = _subdivide(cp, NEWTON_FLATNESS, max_depth)
+        return _lay_out(cp, coarse, oriented_boxes)
+    return _lay_out(cp, _subdivide(cp, leaf_flatness, max_depth), oriented_boxes)
 
 
-def _build_tree(cp, leaf_flatness, max_depth, oriented_boxes=None):
-    """:func:`build_tree` with a given criterion; also returns the estimated leaf count of a
-    :data:`NEWTON_FLATNESS` tree of the same patches."""
+@dataclass
+class _Subdivision:
+    """The leaves of the patches under one criterion (:func:`_subdivide`)."""
+
+    leaves: object
+    accept: object
+    leaf_flatness: float
+
+
+def _subdivide(cp, leaf_flatness, max_depth) -> _Subdivision:
+    """The flat leaves of the patches under ``leaf_flatness`` (checked here), down to
+    ``max_depth`` (capped at :data:`LEAF_CODE_DEPTH`); the accept test keeps the largest
+    accepted flatness and the estimated leaf count of a :data:`NEWTON_FLATNESS` tree."""
     leaf_flatness = float(leaf_flatness)
     if not (leaf_flatness > 0.0 and np.isfinite(leaf_flatness)):
         raise ValueError(f"leaf_flatness must be a positive number, got {leaf_flatness}")
@@ -336,6 +347,13 @@ def _build_tree(cp, leaf_flatness, max_depth, oriented_boxes=None):
     max_depth = min(int(max_depth), LEAF_CODE_DEPTH)
     accept = leaf_accept(leaf_flatness)
     leaves = subdivide_leaves(cp, accept, with_bounds=True, max_depth=int(max_depth))
+    return _Subdivision(leaves=leaves, accept=accept, leaf_flatness=leaf_flatness)
+
+
+def _lay_out(cp, subdivision, oriented_boxes=None) -> Tree:
+    """The :class:`Tree` of the leaves of ``subdivision`` (see :func:`build_tree`)."""
+    leaves, accept = subdivision.leaves, subdivision.accept
+    leaf_flatness = subdivision.leaf_flatness
     N, L = cp.shape[0], leaves.count
     inner_count = (L - N) // 3              # a complete quadtree: 3 more leaves per split
     if 3 * inner_count != L - N:
@@ -377,7 +395,7 @@ def _build_tree(cp, leaf_flatness, max_depth, oriented_boxes=None):
                 root=int(inner_count), stack_size=int(stack_size),
                 leaf_flatness=leaf_flatness, curvature=curvature,
                 oriented_boxes=bool(oriented_boxes))
-    return tree, accept.fine_leaves
+    return tree
 
 
 def _patch_boxes(cp):
@@ -717,93 +735,128 @@ def _quantize_nodes(node_box, node_ref):
     qlo_z, qhi_x, qhi_y, qhi_z | ref0..3)``; child ``c``'s bound along axis ``k`` is
     ``fma(q_k >> 8c & 255, s_k, o_k)`` in float32. The codes are chosen, and checked against
     that float32 decode (with a spare ulp), so that every decoded box contains the float32
-    box it replaces: the slab test stays conservative."""
-    M = node_box.shape[0]
-    lo, hi = node_box[:, 0:3, :].astype(np.float32), node_box[:, 3:6, :].astype(np.float32)
-    valid = (node_ref != EMPTY)[:, None, :] & np.isfinite(lo) & np.isfinite(hi)   # (M,3,4)
-    big = np.float32(np.finfo(np.float32).max)
-    org = _reduce4(np.minimum, np.where(valid, lo, big))                      # (M, 3)
-    top = _reduce4(np.maximum, np.where(valid, hi, -big))
-    org = np.where(org <= top, org, 0.0).astype(np.float32)
-    top = np.where(org <= top, top, org).astype(np.float32)
-    ext = top.astype(np.float64) - org.astype(np.float64)
-    scl = np.nextafter((ext / 253.0).astype(np.float32), np.float32(np.inf))
-    # A code step below one ulp (a node thin along an axis, away from the origin) could not
-    # carry the spare ulp the check below asks for: steps are at least an ulp of the bounds.
-    scl = np.maximum(scl, np.spacing(np.maximum(np.abs(org), np.abs(top))))
-    scl = np.maximum(scl, np.float32(1e-30))
+    box it replaces: the slab test stays conservative. One frozen kernel
+    (:func:`_quantize_kernel`), :data:`NODE_BATCH` nodes at a time.
 
-    lo_t = np.where(valid, lo, org[:, :, None])
-    hi_t = np.where(valid, hi, org[:, :, None])
-    o64, s64 = org[:, :, None].astype(np.float64), scl[:, :, None].astype(np.float64)
-    q_lo, q_hi = _codes(lo_t, o64, s64, np.floor), _codes(hi_t, o64, s64, np.ceil)
-    if not (_widen_codes(q_lo, lo_t, o64, s64, -1) and _widen_codes(q_hi, hi_t, o64, s64, 1)
-            and (org[:, :, None] <= lo_t).all()):
-        raise ValueError("node quantization failed")
+    Args:
+        node_box: ``(M, 6, 4)`` float32, rows ``lo_x, lo_y, lo_z, hi_x, hi_y, hi_z`` of the
+            four children.
+        node_ref: ``(M, 4)`` uint32 child references (:data:`EMPTY` for none).
+
+    Returns:
+        ``(16 M,)`` uint32.
+
+    Raises:
+        ValueError: a box the 8-bit codes cannot hold (never seen; a guard).
+    """
+    backend = array_module()
+    M = node_box.shape[0]
     out = np.empty((M, 16), np.uint32)
-    out[:, 0:3] = org.view(np.uint32)
-    out[:, 3:6] = scl.view(np.uint32)
-    for first, q in ((6, q_lo), (9, q_hi)):
-        q = q.astype(np.uint32)
-        out[:, first:first + 3] = q[:, :, 0] | (q[:, :, 1] << 8) | (q[:, :, 2] << 16) | (
-            q[:, :, 3] << 24)
-    out[:, 12:16] = node_ref
+    box = np.ascontiguousarray(node_box, dtype=np.float32).reshape(M, 24)
+    ref = np.ascontiguousarray(node_ref, dtype=np.uint32).reshape(M, 4)
+    for s in range(0, M, NODE_BATCH):
+        part = slice(s, min(M, s + NODE_BATCH))
+        n = part.stop - part.start
+        words, failed = _quantize_kernel(backend_array(backend.Float, box[part]),
+                                         backend_array(backend.UInt32, ref[part]),
+                                         dr.arange(backend.UInt32, n))
+        if dr.any(failed):
+            raise ValueError("node quantization failed")
+        out[part, :12] = np.stack([w.numpy() for w in words], axis=1)
+    out[:, 12:16] = ref
     return out.reshape(-1)
+
+
+#: Nodes quantized by one launch of :func:`_quantize_kernel` (40 words each in and out).
+NODE_BATCH = 1 << 17
+#: Steps a code may be widened by after its first guess (the guess is at most a few ulps of
+#: the decode away).
+WIDEN_STEPS = 8
+
+
+def _next_float(T, x, up):
+    """The float32 after the finite ``x`` towards +inf (``up``) or -inf: ``numpy.nextafter``
+    bit for bit, except after 0, where it is the smallest normal float (Dr.Jit's CPU kernels
+    treat subnormal operands as 0, which would make the step vanish)."""
+    bits = dr.reinterpret_array(T.UInt32, x)
+    away = (x > 0.0) if up else (x < 0.0)
+    stepped = dr.select(away, bits + 1, bits - 1)
+    return dr.reinterpret_array(T.Float, dr.select(x == 0.0, 0x00800000 if up else 0x80800000,
+                                                   stepped))
+
+
+@frozen
+def _quantize_kernel(box, refs, index):
+    """The codes of the nodes ``index`` (see :func:`_quantize_nodes`): ``(words, failed)``
+    with ``words`` the first 12 words of each node (``UInt32`` each) and ``failed`` where a
+    code could not be made to hold its bound.
+
+    Per axis: the grid's origin ``o`` is the lowest low bound of the valid children (a
+    reference other than :data:`EMPTY` and finite bounds; 0 for none), its step ``s`` the
+    float32 above ``(top - o) / 253`` (at least an ulp of the bounds, and ``1e-30``). A low
+    code starts at ``floor((lo - o) / s)``, a high one at ``ceil((hi - o) / s)`` (clamped to
+    ``[0, 255]``; an invalid child takes ``o`` for both bounds), and steps outwards while its
+    decode ``float32(o + q s)`` (evaluated in float64, where ``q s`` is exact: fused or not,
+    the same value) is not a spare ulp beyond the bound: the float after a low code's decode
+    towards +inf must not exceed the low bound, the float before a high one's must reach the
+    high bound. A low code of 0 decodes to ``o`` and always holds."""
+    T = array_module()
+    Float64 = T.Float64
+    big = float(np.finfo(np.float32).max)
+    lo = [[dr.gather(T.Float, box, index * 24 + (4 * k + c)) for c in range(4)]
+          for k in range(3)]
+    hi = [[dr.gather(T.Float, box, index * 24 + (4 * (3 + k) + c)) for c in range(4)]
+          for k in range(3)]
+    ref = [dr.gather(T.UInt32, refs, index * 4 + c) for c in range(4)]
+    failed = dr.zeros(T.Bool, dr.width(index))
+    origin, step, q_lo, q_hi = [], [], [], []
+    for k in range(3):
+        valid = [(ref[c] != EMPTY) & dr.isfinite(lo[k][c]) & dr.isfinite(hi[k][c])
+                 for c in range(4)]
+        org, top = T.Float(big), T.Float(-big)
+        for c in range(4):
+            org = dr.select(valid[c] & (lo[k][c] < org), lo[k][c], org)
+            top = dr.select(valid[c] & (hi[k][c] > top), hi[k][c], top)
+        some = org <= top
+        org, top = dr.select(some, org, 0.0), dr.select(some, top, 0.0)
+        scl = _next_float(T, T.Float((Float64(top) - Float64(org)) / 253.0), True)
+        magnitude = dr.select(dr.abs(org) > dr.abs(top), dr.abs(org), dr.abs(top))
+        ulp = _next_float(T, magnitude, True) - magnitude
+        scl = dr.select(ulp > scl, ulp, scl)
+        scl = dr.select(scl < 1e-30, T.Float(1e-30), scl)
+        o64, s64 = Float64(org), Float64(scl)
+
+        def decode(q, up):
+            return _next_float(T, T.Float(dr.fma(q, s64, o64)), up)
+
+        codes_lo, codes_hi = [], []
+        for c in range(4):
+            lo_t = dr.select(valid[c], lo[k][c], org)
+            hi_t = dr.select(valid[c], hi[k][c], org)
+            failed |= org > lo_t
+            q = dr.clip(dr.floor((Float64(lo_t) - o64) / s64), 0.0, 255.0)
+            for _ in range(WIDEN_STEPS):
+                q -= dr.select((decode(q, True) > lo_t) & (q > 0.0), 1.0, 0.0)
+            failed |= (decode(q, True) > lo_t) & (q > 0.0)
+            codes_lo.append(T.UInt32(q))
+            q = dr.clip(dr.ceil((Float64(hi_t) - o64) / s64), 0.0, 255.0)
+            for _ in range(WIDEN_STEPS):
+                short = decode(q, False) < hi_t
+                failed |= short & (q == 255.0)
+                q += dr.select(short & (q < 255.0), 1.0, 0.0)
+            failed |= decode(q, False) < hi_t
+            codes_hi.append(T.UInt32(q))
+        origin.append(dr.reinterpret_array(T.UInt32, org))
+        step.append(dr.reinterpret_array(T.UInt32, scl))
+        q_lo.append(codes_lo[0] | (codes_lo[1] << 8) | (codes_lo[2] << 16) | (codes_lo[3] << 24))
+        q_hi.append(codes_hi[0] | (codes_hi[1] << 8) | (codes_hi[2] << 16) | (codes_hi[3] << 24))
+    return origin + step + q_lo + q_hi, failed
 
 
 def _reduce4(op, values):
     """``op`` over the last axis (of length 4) of ``values``: faster than numpy's reduction
     along a short inner axis."""
     return op(op(values[..., 0], values[..., 1]), op(values[..., 2], values[..., 3]))
-
-
-def _codes(bound, origin, step_size, rounding):
-    """First guess of the 8-bit codes of ``bound``: ``rounding((bound - origin) /
-    step_size)`` clamped to ``[0, 255]``, as int64."""
-    x = bound - origin
-    x /= step_size
-    rounding(x, out=x)
-    np.clip(x, 0.0, 255.0, out=x)
-    return x.astype(np.int64)
-
-
-def _widen_codes(q, bound, origin, step_size, step):
-    """Step the codes ``q`` (in place) outwards, ``step = -1`` for low bounds and ``+1`` for
-    high ones, until their float32 decode with a spare ulp lies beyond ``bound``; at most 8
-    steps. After a first pass over all codes only those that still miss are looked at.
-
-    Args:
-        q: ``(M, 3, 4)`` int64 codes in ``[0, 255]``; bound: their ``(M, 3, 4)`` float32
-            bounds; origin, step_size: ``(M, 3, 1)`` float64 decode parameters.
-
-    Returns:
-        Whether every code now holds its bound (a low code of 0 decodes to the origin, the
-        lowest bound, and always holds).
-    """
-    towards = np.float32(np.inf if step < 0 else -np.inf)
-    limit = 0 if step < 0 else 255
-
-    def misses(spare, b):
-        return spare > b if step < 0 else spare < b
-
-    todo = np.flatnonzero(misses(np.nextafter((origin + q * step_size).astype(np.float32),
-                                              towards), bound))
-    q, bound = q.reshape(-1), bound.reshape(-1)
-    origin, step_size = origin.reshape(-1), step_size.reshape(-1)
-    for attempt in range(9):
-        if attempt:
-            axis = todo // 4
-            decoded = (origin[axis] + q[todo] * step_size[axis]).astype(np.float32)
-            todo = todo[misses(np.nextafter(decoded, towards), bound[todo])]
-        at_limit = q[todo] == limit
-        if step > 0 and at_limit.any():
-            return False
-        todo = todo[~at_limit]
-        if todo.size == 0:
-            return True
-        if attempt < 8:
-            q[todo] += step
-    return False
 
 
 def _leaf_words(frame, oriented_boxes):
