@@ -327,3 +327,35 @@ def test08_leaf_code_and_depth_cap():
     at_cap = build_tree(cp, 0.05, max_depth=build.LEAF_CODE_DEPTH)
     np.testing.assert_array_equal(capped.leaf_data, at_cap.leaf_data)
     np.testing.assert_array_equal(capped.node_q, at_cap.node_q)
+
+
+def test09_node_codes_hold_any_box():
+    """Node quantization on boxes of every magnitude and offset (1e-8 to 1e2 wide, at up to
+    1e7 from the origin, some slots empty, some degenerate): every decoded child box, as the
+    kernel decodes it (``fma`` in float32, here float64 then rounded, which an exact
+    ``q * s`` makes the same), contains the float32 box, with an ulp to spare where the
+    decode rounds."""
+    rng = np.random.default_rng(9)
+    M = 20000
+    centre = rng.normal(size=(M, 3, 4)) * 10.0 ** rng.uniform(-6, 6, (M, 1, 1)) + \
+        rng.choice([0.0, 1e3, -1e5, 1e7], (M, 1, 1))
+    width = np.abs(rng.normal(size=(M, 3, 4))) * 10.0 ** rng.uniform(-8, 2, (M, 1, 1))
+    width[rng.random((M, 3, 4)) < 0.05] = 0.0
+    lo = centre.astype(np.float32)
+    hi = np.maximum((centre + width).astype(np.float32), lo)
+    ref = rng.integers(0, 1 << 20, (M, 4)).astype(np.uint32)
+    ref[rng.random((M, 4)) < 0.2] = EMPTY
+    words = build._quantize_nodes(np.concatenate([lo, hi], axis=1), ref)
+
+    class Nodes:
+        node_q = words
+    d_lo, d_hi, d_ref = decoded_nodes(Nodes)
+    np.testing.assert_array_equal(d_ref, ref)
+    valid = (ref != EMPTY)[:, :, None]
+    lo_t, hi_t = lo.transpose(0, 2, 1), hi.transpose(0, 2, 1)
+    origin = words.reshape(-1, 16)[:, None, 0:3].view(np.float32)
+    assert np.all(~valid | (d_lo <= lo_t)) and np.all(~valid | (d_hi >= hi_t))
+    # The spare ulp, except at a low code of 0 (the origin itself, decoded exactly).
+    spare = (np.nextafter(d_lo, np.float32(np.inf)) <= lo_t) | (d_lo == origin)
+    assert np.all(~valid | spare)
+    assert np.all(~valid | (np.nextafter(d_hi, np.float32(-np.inf)) >= hi_t))
