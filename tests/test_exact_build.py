@@ -359,3 +359,13 @@ def test09_node_codes_hold_any_box():
     spare = (np.nextafter(d_lo, np.float32(np.inf)) <= lo_t) | (d_lo == origin)
     assert np.all(~valid | spare)
     assert np.all(~valid | (np.nextafter(d_hi, np.float32(-np.inf)) >= hi_t))
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test10_patch_scale_is_the_normal_scale(name):
+    """The tree's per-patch normal scale is ``core.patch.normal_scale`` (the diagonal of
+    the patch's control-point box) in float32, bit for bit."""
+    from mi_bezier.core.patch import normal_scale
+    cp = MODELS[name]()
+    np.testing.assert_array_equal(build_tree(cp, 0.2).patch_scale,
+                                  normal_scale(cp).astype(np.float32))

@@ -44,7 +44,6 @@ from dataclasses import dataclass, field
 import drjit as dr
 import numpy as np
 
-from ..core import patch as patch_math
 from ..core import patches
 from ..core.subdivision import (UV_BITS, UV_SCALE, array_module, backend_array, child_net,
                                 bounds, frozen, subdivide_leaves)
@@ -391,7 +390,8 @@ def _lay_out(cp, subdivision, oriented_boxes=None) -> Tree:
     levels = top_levels + int(leaves.patch_depth.max()) + 1
     stack_size = 3 * levels + 4 * MAX_SUB_DEPTH + 4
     tree = Tree(node_q=node_q, leaf_data=leaf_data, patch_cp=patches.flat_buffer(cp),
-                patch_scale=patch_math.normal_scale(cp).astype(np.float32),
+                # normal_scale(cp), the diagonal of the same boxes: bit for bit, one pass less.
+                patch_scale=np.linalg.norm(box_max - box_min, axis=1).astype(np.float32),
                 root=int(inner_count), stack_size=int(stack_size),
                 leaf_flatness=leaf_flatness, curvature=curvature,
                 oriented_boxes=bool(oriented_boxes))
