@@ -14,6 +14,7 @@ from mi_bezier.core.patch import split_curve
 from mi_bezier.core.subdivision import UV_SCALE
 from mi_bezier.exact import build
 from mi_bezier.exact.build import EMPTY, LEAF_BIT, LEAF_MASK, build_tree
+from mi_bezier.exact.top_tree import top_node_count, top_tree
 
 TEAPOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "teapot.bpt"
 
@@ -223,7 +224,7 @@ def test03_memory_no_larger_than_before(name, leaf_flatness):
     tree = build_tree(cp, leaf_flatness)
     assert tree.memory_bytes <= EARLIER_MEMORY[name, leaf_flatness]
     N = cp.shape[0]
-    assert tree.node_count == (tree.leaf_count - N) // 3 + build._top_node_count(N)
+    assert tree.node_count == (tree.leaf_count - N) // 3 + top_node_count(N)
 
 
 def test04_runs_and_batches_do_not_change_the_tree(monkeypatch):
@@ -249,9 +250,9 @@ def test05_top_tree_node_count(count):
     rng = np.random.default_rng(count)
     lo = rng.uniform(-1, 1, (count, 3))
     hi = lo + rng.uniform(0, 0.1, (count, 3))
-    boxes, refs, _ = build._top_tree(np.arange(count, dtype=np.uint64), lo.astype(np.float32),
+    boxes, refs, _ = top_tree(np.arange(count, dtype=np.uint64), lo.astype(np.float32),
                                      hi.astype(np.float32), lo, hi, 0)
-    assert boxes.shape[0] == refs.shape[0] == build._top_node_count(count)
+    assert boxes.shape[0] == refs.shape[0] == top_node_count(count)
 
 
 def test06_compatible_leaf_record_and_checked_parameters():
