@@ -180,8 +180,8 @@ def render_ratio(scene_file, spp, res, runs):
     out = []
     for name in ("exact_path", "path"):
         integrator = mi.load_dict({"type": name})
-        out.append(seconds(lambda: dr.eval(mi.render(scene, integrator=integrator, spp=spp)),
-                           runs))
+        out.append(seconds(lambda: (dr.eval(mi.render(scene, integrator=integrator, spp=spp)),
+                                    dr.sync_thread()), runs))
     return out, tuple(film.size())
 
 
