@@ -261,10 +261,14 @@ def _checked(array, where):
                          f"got {array.shape}")
     step = 1 << 16  # patches per finiteness check: bounded temporary memory
     for start in range(0, array.shape[0], step):
-        finite = np.isfinite(array[start:start + step]).reshape(-1, FLOATS_PER_PATCH).all(axis=1)
-        if not finite.all():
-            bad = start + int(np.flatnonzero(~finite)[0])
-            raise ValueError(f"{where}: control_points of patch {bad} are not finite")
+        chunk = array[start:start + step]
+        # One reduction over the whole chunk (numpy reduces a short inner axis slowly); the
+        # patch is looked for only when there is one to name.
+        if np.isfinite(chunk).all():
+            continue
+        finite = np.isfinite(chunk).reshape(-1, FLOATS_PER_PATCH).all(axis=1)
+        bad = start + int(np.flatnonzero(~finite)[0])
+        raise ValueError(f"{where}: control_points of patch {bad} are not finite")
     return array
 
 
