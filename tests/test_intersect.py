@@ -674,6 +674,15 @@ def test21_replayed_queries_equal_traced_ones(variant_llvm_ad_rgb):
     worker.join()
     np.testing.assert_array_equal(out["t"], expected)
 
+    # Rays of incompatible sizes are refused (no read past the end of an input), as the
+    # lazy trace refuses them.
+    bad = mi.Ray3f(ray)
+    bad.maxt = mi.Float([1.0, 2.0])
+    with pytest.raises((ValueError, RuntimeError)):
+        dr.eval(X.intersect(bad, evaluate=False))
+    with pytest.raises(RuntimeError, match="ragged"):
+        X.intersect(bad)
+
     # Another model of a recorded layout shares its recording.
     other = ExactIntersector(cp[4:24], leaf_flatness=NEWTON_FLATNESS)
     layout = other.buffers(dr.JitBackend.LLVM).layout
