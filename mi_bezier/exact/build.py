@@ -45,9 +45,9 @@ import drjit as dr
 import numpy as np
 
 from ..core import patches
-from .top_tree import top_node_count, top_tree
 from ..core.subdivision import (UV_BITS, UV_SCALE, array_module, backend_array, child_net,
                                 bounds, frozen, subdivide_leaves)
+from .top_tree import top_node_count, top_tree
 
 #: Leaves this flat (control points within this fraction of the leaf's bounding-box diagonal
 #: of its corners' bilinear patch, about 20° of bending) are solved by Newton from the
@@ -317,9 +317,10 @@ def build_tree(control_points, leaf_flatness: float | None = None,
     if leaf_flatness is None:
         coarse = _subdivide(cp, COARSE_FLATNESS, max_depth)
         # A fine tree: its leaf records with oriented boxes, a node per three leaves, and the
-        # patches (48 floats and a normal scale each).
+        # patches (their control points and normal scale, float32).
         per_leaf = 4 * (LEAF_WORDS + OBB_WORDS) + 64 / 3
-        fine_bytes = coarse.accept.fine_leaves * per_leaf + cp.shape[0] * 4 * (48 + 1)
+        per_patch = 4 * (patches.FLOATS_PER_PATCH + 1)
+        fine_bytes = coarse.accept.fine_leaves * per_leaf + cp.shape[0] * per_patch
         if coarse.accept.curvature > NEWTON_FLATNESS and fine_bytes <= FINE_TREE_BUDGET:
             coarse = _subdivide(cp, NEWTON_FLATNESS, max_depth)
         return _lay_out(cp, coarse, oriented_boxes)

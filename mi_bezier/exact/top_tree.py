@@ -14,6 +14,10 @@ the slice of the chosen axis, and the split is applied to the three permutations
 partition of each (:func:`_split`: the positions of the left and of the right items, in
 order, by ``flatnonzero``; no float sort, no reduction over the items). The nodes' boxes are
 unions of their children's, computed bottom-up once the structure is known.
+
+(Grouping consecutive items along a Morton curve, an earlier scheme, made loose boxes wherever
+the curve jumps: on a 100k-patch terrain rays visited 2.5 times the nodes of a root-to-leaf
+path.)
 """
 
 from __future__ import annotations
