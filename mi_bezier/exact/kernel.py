@@ -554,10 +554,24 @@ def _visit_node(B, node, ray, t_best, stack, sp):
 
     _sort4(keys, ids)      # the four children by entry distance
 
-    for c in (3, 2, 1):
-        stack[sp] = _pack(T, ids[c], keys[c])
-        sp = sp + dr.select(keys[c] < dr.inf, T.UInt32(1), T.UInt32(0))
+    sp = _push_far(T, stack, sp, ids, keys)
     return ids[0], keys[0], sp, keys[0] < dr.inf
+
+
+@dr.syntax
+def _push_far(T, stack, sp, ids, keys):
+    """Push the hit children ``1..3`` (sorted: a child is hit only if the nearer ones are),
+    the farthest first. Each write is skipped where no lane of a packet pushes it."""
+    if keys[1] < dr.inf:
+        if keys[2] < dr.inf:
+            if keys[3] < dr.inf:
+                stack[sp] = _pack(T, ids[3], keys[3])
+                sp += 1
+            stack[sp] = _pack(T, ids[2], keys[2])
+            sp += 1
+        stack[sp] = _pack(T, ids[1], keys[1])
+        sp += 1
+    return sp
 
 
 def _obb_keep(B, leaf, ray, t_best):
