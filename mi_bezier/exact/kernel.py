@@ -68,6 +68,7 @@ from ..core import patch as patch_math
 from ..core.subdivision import aligned_empty
 from .build import (NEWTON_FLATNESS, DEVICE_ARRAYS, EMPTY, LEAF_BIT, LEAF_MASK,
                     MAX_SUB_DEPTH, OBB_STEPS, SUB_BIT, Tree, obb_axes, orthonormal_basis)
+from .ray_order import coherent_order
 
 #: Newton steps per leaf (quadratic convergence from a start inside a flat leaf).
 NEWTON_STEPS = 6
@@ -327,7 +328,8 @@ def trace(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats=None):
             dr.select(valid, hit.v, 0.0), dr.select(valid, hit.patch, 0))
 
 
-def trace_evaluated(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats=None):
+def trace_evaluated(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats=None,
+                    reorder: bool = True):
     """:func:`trace`, replayed from a recording (:func:`drjit.freeze`; the results evaluated)
     where it can be: outside symbolic code (loops, conditionals, calls), on the main thread.
     Tracing the traversal in Python costs about 18 ms a call whatever the number of rays (a
@@ -337,7 +339,11 @@ def trace_evaluated(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats
     Recordings are made per :attr:`Buffers.layout` (not per tree: trees of one layout share
     them) and kind of query; at most :data:`REPLAY_RECORDINGS` such keys are kept.
 
-    Args and returns: as :func:`trace`.
+    Rays in random order are traced in a coherent order
+    (:func:`~mi_bezier.exact.ray_order.coherent_order`) and answered in theirs.
+
+    Args and returns: as :func:`trace`, and
+        reorder: whether rays may be reordered for the traversal (the answers do not change).
     """
     if dr.flag(dr.JitFlag.SymbolicScope) or threading.current_thread() is not \
             threading.main_thread():
@@ -346,12 +352,22 @@ def trace_evaluated(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats
     # an ``active`` of True) and arrays mapped from numpy (whose alignment changes the
     # kernel's loads) made Dr.Jit record again for many calls.
     T = B.types
-    index = dr.arange(T.UInt32, dr.width((o, d, maxt, active)))
+    width = dr.width((o, d, maxt, active))
+    o, d = dr.zeros(T.Array3f, width) + o, dr.zeros(T.Array3f, width) + d
+    maxt, active = dr.zeros(T.Float, width) + maxt, active | dr.zeros(T.Bool, width)
+    # Rays in random order are sorted so that a SIMD packet holds similar rays.
+    order = coherent_order(T, o, d, active) if reorder else None
+    index = dr.arange(T.UInt32, width) if order is None else order
     o, d = (T.Array3f(*(dr.gather(T.Float, c, index) for c in v)) for v in (o, d))
     maxt, active = dr.gather(T.Float, maxt, index), dr.gather(T.Bool, active, index)
     dr.make_opaque(o, d, maxt, active)
     result, counts = _recorder(B.layout, bool(any_hit), stats is not None)(
         B.arrays, o, d, maxt, active)
+    if order is not None:            # back to the caller's order: ray order[k] got answer k
+        back = dr.empty(T.UInt32, width)
+        dr.scatter(back, dr.arange(T.UInt32, width), order)
+        result = tuple(dr.gather(type(r), r, back) for r in result)
+        counts = counts and {k: dr.gather(T.UInt32, v, back) for k, v in counts.items()}
     if stats is not None:
         stats.update(counts)
     return result
