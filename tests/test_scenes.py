@@ -62,7 +62,11 @@ def test03_scene_models_up_to_date(name):
     control_points = load_bpt(path)
     expected = models.MODELS[name]()
     assert control_points.shape == expected.shape
-    assert np.array_equal(control_points, expected), \
+    # Up to float64 rounding: numpy releases differ in the last bit of their trigonometry
+    # (numpy 2.4.6 moved 216 of the vase's 3072 coordinates by 5.6e-17); a change of the
+    # generator moves points by far more.
+    extent = np.abs(expected).max()
+    assert np.allclose(control_points, expected, rtol=0.0, atol=1e-12 * extent), \
         f"{path} is stale: run python -m mi_bezier.models scenes/models"
 
 
