@@ -8,7 +8,7 @@ camera rays in their rows (measured with the traversal statistics).
 
 :func:`coherent_order` sorts such rays by a Morton code of their origin's cell in the rays'
 bounding box and of their direction's cell in the octahedral map (a stable radix sort,
-``drjit.argsort``); rays that already come grouped (most neighbours in one cell, as a
+:func:`sort_keys`); rays that already come grouped (most neighbours in one cell, as a
 camera's rows) keep their order. Only the evaluated queries
 (:func:`~mi_bezier.exact.kernel.trace_evaluated`) reorder: a query traced into a render's
 kernel cannot.
@@ -90,4 +90,22 @@ def coherent_order(T, o, d, active):
     dr.eval(key)
     if grouped(T, key):
         return None
-    return dr.argsort(key)
+    return sort_keys(T, key)
+
+
+def sort_keys(T, key):
+    """The stable order of ``key`` (``UInt32`` below ``2**(5 * ORDER_BITS)``): two radix
+    passes of Dr.Jit's stable ``block_mkperm`` over the key's bits (``drjit.argsort``, which
+    it uses too, makes three over all 32 bits: 5.9 against 3.7 ms for 512² keys), or
+    ``drjit.argsort`` where a Dr.Jit release has no such pass."""
+    mkperm = getattr(getattr(dr, "detail", None), "block_mkperm", None)
+    if mkperm is None:
+        return dr.argsort(key)
+    width, bits = dr.width(key), 5 * ORDER_BITS
+    low_bits = bits // 2
+    low = key & ((1 << low_bits) - 1)
+    dr.eval(low)
+    first = mkperm(low, width, 1 << low_bits)
+    high = dr.gather(T.UInt32, key >> low_bits, first)
+    dr.eval(high)
+    return dr.gather(T.UInt32, first, mkperm(high, width, 1 << (bits - low_bits)))
