@@ -109,10 +109,16 @@ def test03_reordered_queries_answer_as_traced(leaf_flatness):
     cp = load_bpt(TEAPOT)
     X = ExactIntersector(cp, leaf_flatness=leaf_flatness)
     o, d = random_rays(cp, COUNT, 5)
+    # Rays the traversal refuses (non-finite origins, zero or non-finite directions) among
+    # them: their keys must stay in range.
+    o[:3], d[3:6] = [np.nan, 0, 0], [0, 0, 0]
+    o[6], d[7], o[8] = [np.inf, 1, 2], [np.nan, 1, 0], [-1e38, 0, 1e38]
     ray = jit_rays(o, d)
     ray.maxt = mi.Float(np.where(np.arange(COUNT) % 3 == 0, 2.0, np.inf).astype(np.float32))
     B, o3, d3, _, on = X._inputs(ray, True)
     assert ray_order.coherent_order(B.types, o3, d3, on) is not None
+    keys = ray_order.cell_keys(B.types, o3, d3, on).numpy()
+    assert keys.max() < 1 << (5 * ray_order.ORDER_BITS)
     active = mi.Bool(np.arange(COUNT) % 7 != 0)
     lazy_stats, replay_stats = {}, {}
     lazy = X.intersect(ray, active, lazy_stats, evaluate=False)

@@ -43,8 +43,7 @@ def cell_keys(T, o, d, active):
         hi = dr.max(dr.select(active, c, -dr.inf))
         span = hi - lo
         scale = dr.select(dr.isfinite(span) & (span > 0.0), cells / span, 0.0)
-        cell = dr.select(active, (c - lo) * scale, 0.0)
-        coords.append(T.UInt32(dr.clip(cell, 0.0, cells - 1.0)))
+        coords.append(_cell(T, active, (c - lo) * scale, cells))
     # Octahedral map of the direction, onto [-1, 1]^2.
     norm = dr.abs(d.x) + dr.abs(d.y) + dr.abs(d.z)
     norm = dr.select(active & (norm > 0.0), norm, 1.0)
@@ -53,13 +52,20 @@ def cell_keys(T, o, d, active):
     px, py = (dr.select(fold, dr.copysign(1.0 - dr.abs(py), px), px),
               dr.select(fold, dr.copysign(1.0 - dr.abs(px), py), py))
     for p in (px, py):
-        cell = dr.select(active, (p + 1.0) * (0.5 * cells), 0.0)
-        coords.append(T.UInt32(dr.clip(cell, 0.0, cells - 1.0)))
+        coords.append(_cell(T, active, (p + 1.0) * (0.5 * cells), cells))
     key = dr.zeros(T.UInt32, width)
     for bit in range(ORDER_BITS - 1, -1, -1):
         for c in coords:
             key = (key << 1) | ((c >> bit) & 1)
     return dr.select(active, key, (1 << (len(coords) * ORDER_BITS)) - 1)
+
+
+def _cell(T, active, x, cells):
+    """``x`` as a cell index in ``[0, cells)``: 0 where inactive or not finite (rays the
+    traversal refuses), so that a key never exceeds its bits (the radix passes index their
+    histograms with it)."""
+    x = dr.select(active & dr.isfinite(x), x, 0.0)
+    return T.UInt32(dr.clip(x, 0.0, cells - 1.0)) & (cells - 1)
 
 
 def grouped(T, key) -> bool:
