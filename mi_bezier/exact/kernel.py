@@ -306,9 +306,7 @@ def trace(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats=None):
         invalid lanes have ``u = v = 0`` and patch 0.
     """
     T = B.types
-    width = dr.width((o, d, maxt, active))
-    o, d = dr.zeros(T.Array3f, width) + o, dr.zeros(T.Array3f, width) + d
-    maxt, active = dr.zeros(T.Float, width) + maxt, active | dr.zeros(T.Bool, width)
+    o, d, maxt, active = _broadcast(T, o, d, maxt, active)
 
     length = dr.norm(d)
     finite = dr.isfinite(o.x) & dr.isfinite(o.y) & dr.isfinite(o.z) & dr.isfinite(length)
@@ -352,9 +350,8 @@ def trace_evaluated(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats
     # an ``active`` of True) and arrays mapped from numpy (whose alignment changes the
     # kernel's loads) made Dr.Jit record again for many calls.
     T = B.types
-    width = dr.width((o, d, maxt, active))
-    o, d = dr.zeros(T.Array3f, width) + o, dr.zeros(T.Array3f, width) + d
-    maxt, active = dr.zeros(T.Float, width) + maxt, active | dr.zeros(T.Bool, width)
+    o, d, maxt, active = _broadcast(T, o, d, maxt, active)
+    width = dr.width(active)
     # Rays in random order are sorted so that a SIMD packet holds similar rays.
     order = coherent_order(T, o, d, active) if reorder else None
     index = dr.arange(T.UInt32, width) if order is None else order
@@ -367,10 +364,18 @@ def trace_evaluated(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats
         back = dr.empty(T.UInt32, width)
         dr.scatter(back, dr.arange(T.UInt32, width), order)
         result = tuple(dr.gather(type(r), r, back) for r in result)
-        counts = counts and {k: dr.gather(T.UInt32, v, back) for k, v in counts.items()}
+        if counts is not None:
+            counts = {k: dr.gather(T.UInt32, v, back) for k, v in counts.items()}
     if stats is not None:
         stats.update(counts)
     return result
+
+
+def _broadcast(T, o, d, maxt, active):
+    """The query's inputs at the rays' common width (literals and width-1 arrays widened)."""
+    width = dr.width((o, d, maxt, active))
+    o, d = dr.zeros(T.Array3f, width) + o, dr.zeros(T.Array3f, width) + d
+    return o, d, dr.zeros(T.Float, width) + maxt, active | dr.zeros(T.Bool, width)
 
 
 #: Frozen traversals kept by :func:`trace_evaluated` (one per layout and kind of query; the

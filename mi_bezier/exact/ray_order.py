@@ -73,8 +73,7 @@ def grouped(T, key) -> bool:
     width = dr.width(key)
     following = dr.gather(T.UInt32, key, dr.minimum(dr.arange(T.UInt32, width) + 1,
                                                     width - 1))
-    same = dr.count(key == following)
-    return int(same[0] if dr.is_array_v(same) else same) >= GROUPED_FRACTION * width
+    return dr.count(key == following)[0] >= GROUPED_FRACTION * width
 
 
 def coherent_order(T, o, d, active):
