@@ -15,6 +15,7 @@ import mitsuba as mi
 from mi_bezier import load_bpt
 from mi_bezier.exact import ExactIntersector, kernel, ray_order
 from mi_bezier.exact.build import COARSE_FLATNESS, NEWTON_FLATNESS
+from test_intersect import _rays_in_jit_memory as jit_rays
 
 TEAPOT = "/work/shared/data/teapot.bpt"
 COUNT = 2 * ray_order.MIN_RAYS
@@ -45,14 +46,6 @@ def camera_rows(cp, side):
     target = 0.5 * (lo + hi) + np.stack([x.ravel(), np.zeros(side * side), z.ravel()], 1) * \
         np.linalg.norm(hi - lo)
     return np.broadcast_to(eye, target.shape).copy(), target - eye
-
-
-def jit_rays(o, d):
-    index = dr.arange(mi.UInt32, o.shape[0])
-    ray = mi.Ray3f(*(T(*(dr.gather(mi.Float, mi.Float(c.astype(np.float32)), index)
-                         for c in a.T)) for T, a in ((mi.Point3f, o), (mi.Vector3f, d))))
-    dr.make_opaque(ray)
-    return ray
 
 
 def types():
