@@ -14,7 +14,7 @@ from mi_bezier.core.patch import split_curve
 from mi_bezier.core.subdivision import UV_SCALE
 from mi_bezier.exact import build
 from mi_bezier.exact.build import EMPTY, LEAF_BIT, LEAF_MASK, build_tree
-from mi_bezier.exact.top_tree import top_node_count, top_tree
+from mi_bezier.exact.top_tree import top_tree
 
 TEAPOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "teapot.bpt"
 
@@ -224,7 +224,7 @@ def test03_memory_no_larger_than_before(name, leaf_flatness):
     tree = build_tree(cp, leaf_flatness)
     assert tree.memory_bytes <= EARLIER_MEMORY[name, leaf_flatness]
     N = cp.shape[0]
-    assert tree.node_count == (tree.leaf_count - N) // 3 + top_node_count(N)
+    assert 1 <= tree.node_count - (tree.leaf_count - N) // 3 <= max(1, N - 1)
 
 
 def test04_runs_and_batches_do_not_change_the_tree(monkeypatch):
@@ -243,16 +243,16 @@ def test04_runs_and_batches_do_not_change_the_tree(monkeypatch):
     assert pieces.node_count == whole.node_count and pieces.stack_size == whole.stack_size
 
 
-@pytest.mark.parametrize("count", list(range(1, 40)) + [63, 64, 65, 257, 1000, 4097])
-def test05_top_tree_node_count(count):
-    """The top tree's node count, known before it is built (to preallocate the nodes),
-    is the count the build makes."""
-    rng = np.random.default_rng(count)
-    lo = rng.uniform(-1, 1, (count, 3))
-    hi = lo + rng.uniform(0, 0.1, (count, 3))
-    boxes, refs, _ = top_tree(np.arange(count, dtype=np.uint64), lo.astype(np.float32),
-                                     hi.astype(np.float32), lo, hi, 0)
-    assert boxes.shape[0] == refs.shape[0] == top_node_count(count)
+def test05_mixed_sizes_every_leaf_once_and_stack_deep_enough():
+    """Patches of very different sizes (a backdrop's three and a vase's), whose top tree is
+    no longer balanced: every leaf is reached once, and the stack holds three entries per
+    level of the deepest path with room for the per-ray splits."""
+    cp = np.concatenate([models.backdrop(), models.vase() * 0.5])
+    tree = build_tree(cp)
+    paths, reached = leaf_paths(tree)
+    assert np.all(reached == 1)
+    deepest = max(len(p) for p in paths)
+    assert tree.stack_size >= 3 * deepest + 4 * build.MAX_SUB_DEPTH
 
 
 def test06_compatible_leaf_record_and_checked_parameters():

@@ -3,29 +3,9 @@ splits as :func:`mi_bezier.exact.top_tree.top_tree`, by a float sort of every ra
 (``_sort_ranges``) and a reduction over all items per child and level (``_range_bounds``).
 Where no centres tie, both give the same arrays."""
 
-from collections import Counter
-
 import numpy as np
 
 from mi_bezier.exact.build import EMPTY
-
-
-def node_count(count):
-    """Nodes :func:`median_split_tree` makes over ``count`` items (the split depends on counts
-    only)."""
-    nodes, level = 0, Counter({int(count): 1})
-    while level:
-        nodes += sum(level.values())
-        below = Counter()
-        for c, times in level.items():
-            if c <= 4:
-                continue
-            for half in ((c + 1) // 2, c - (c + 1) // 2):
-                for quarter in ((half + 1) // 2, half - (half + 1) // 2):
-                    if quarter > 1:
-                        below[quarter] += times
-        level = below
-    return nodes
 
 
 def median_split_tree(item_ref, item_lo, item_hi, box_min, box_max, first_id):

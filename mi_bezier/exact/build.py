@@ -47,7 +47,7 @@ import numpy as np
 from ..core import patches
 from ..core.subdivision import (UV_BITS, UV_SCALE, array_module, backend_array, child_net,
                                 bounds, frozen, subdivide_leaves)
-from .top_tree import top_node_count, top_tree
+from .top_tree import top_tree
 
 #: Leaves this flat (control points within this fraction of the leaf's bounding-box diagonal
 #: of its corners' bilinear patch, about 20° of bending) are solved by Newton from the
@@ -359,19 +359,19 @@ def _lay_out(cp, subdivision, oriented_boxes=None) -> Tree:
     inner_count = (L - N) // 3              # a complete quadtree: 3 more leaves per split
     if 3 * inner_count != L - N:
         raise ValueError("the subdivision's leaves do not tile the patches")
-    top_count = top_node_count(N)
-    if L > LEAF_MASK or inner_count + top_count > LEAF_MASK:
+    # The top tree has fewer nodes than patches (every node has two children or more).
+    if L > LEAF_MASK or inner_count + max(N, 1) > LEAF_MASK:
         raise ValueError("too many sub-patches for the 30-bit node references")
 
     curvature = min(accept.curvature, leaf_flatness)
     if oriented_boxes is None:
         oriented_boxes = curvature <= NEWTON_FLATNESS
     words = LEAF_WORDS + (OBB_WORDS if oriented_boxes else 0)
-    node_q = np.empty(16 * (inner_count + top_count), np.uint32)
+    inner_q = np.empty(16 * inner_count, np.uint32)
     leaf_data = np.empty(words * L, np.uint32)
     root_ref = np.empty(N, np.uint64)
     root_lo, root_hi = np.empty((N, 3), np.float32), np.empty((N, 3), np.float32)
-    out = dict(node_q=node_q.reshape(-1, 16), leaf_data=leaf_data.reshape(-1, words),
+    out = dict(node_q=inner_q.reshape(-1, 16), leaf_data=leaf_data.reshape(-1, words),
                root_ref=root_ref, root_lo=root_lo, root_hi=root_hi)
     first_node = 0
     for first_patch, last_patch, sl in leaves.runs(RUN_LEAVES):
@@ -379,14 +379,13 @@ def _lay_out(cp, subdivision, oriented_boxes=None) -> Tree:
     if first_node != inner_count:
         raise ValueError("the subdivision's leaves do not tile the patches")
 
-    # ---- Top level: a 4-wide tree over the patch roots, split top-down at medians ----
+    # ---- Top level: a 4-wide tree over the patch roots, split top-down (surface area) ----
     box_min, box_max = _patch_boxes(cp)
     top_box, top_ref, top_levels = top_tree(root_ref, root_lo, root_hi, box_min, box_max,
                                             inner_count)
-    if top_box.shape[0] != top_count:
-        raise AssertionError("top tree node count mismatch")
-    out["node_q"][inner_count:] = _quantize_nodes(top_box, top_ref.astype(np.uint32)).reshape(
-        -1, 16)
+    node_q = np.concatenate([inner_q, _quantize_nodes(top_box, top_ref.astype(np.uint32))
+                             .reshape(-1)])
+    del inner_q
     # Nearest-first pushes at most three entries per level; below a patch's root there are as
     # many levels of inner nodes as its deepest leaf's depth.
     levels = top_levels + int(leaves.patch_depth.max()) + 1

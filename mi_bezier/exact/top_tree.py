@@ -1,77 +1,76 @@
 """The top level of the exact backend's tree: a 4-wide BVH over the patches' root boxes.
 
-The tree is built top-down by median splits, a level at a time, vectorized over the level's
-nodes (numpy). Each node's items are split at the median of the longest axis of their centres,
-and each half again along its own longest axis: four children per node, which are items (a
-single one), nodes of the next level, or empty. A node of at most four items takes them
-directly.
+The tree is built top-down, a level at a time, vectorized over the level's nodes (numpy).
+Each node's items are split in two, and each half in two again: four children per node, which
+are items (a single one), nodes of the next level, or empty. A node of at most four items takes
+them directly. A split cuts the items' order along the longest axis of their centres, at the
+cut of least surface area cost (:func:`_sah_splits`), so that a large patch (a floor, a
+backdrop) is not grouped with small ones, whose boxes every ray near it would then enter.
+Below the depth of a balanced tree plus :data:`SAH_EXTRA_LEVELS`, the cut is at the median
+(:func:`_median_splits`), which bounds the depth.
 
 Nothing is sorted per level: the items are sorted once along each of the three axes (three
 permutations), and every split keeps the three permutations grouped by range (every range's
-items are a contiguous slice of each, still sorted along that axis). A range's extent along an
-axis is then the last minus the first centre of its slice, its median split the first half of
-the slice of the chosen axis, and the split is applied to the three permutations by one stable
-partition of each (:func:`_split`: the positions of the left and of the right items, in
-order, by ``flatnonzero``; no float sort, no reduction over the items). The nodes' boxes are
-unions of their children's, computed bottom-up once the structure is known.
+items are a contiguous slice of each, still sorted along that axis). A range's candidate cuts
+along an axis are then positions in its slice, and a split is applied to the three
+permutations by one stable partition of each (:func:`_split`: the positions of the left and
+of the right items, in order, by ``flatnonzero``; no float sort). The nodes' boxes are unions
+of their children's, computed bottom-up once the structure is known.
 
 (Grouping consecutive items along a Morton curve, an earlier scheme, made loose boxes wherever
 the curve jumps: on a 100k-patch terrain rays visited 2.5 times the nodes of a root-to-leaf
-path.)
+path. Median splits, the scheme before this one, grouped a studio backdrop's three large
+patches with the teapot's: camera rays visited 7.4 nodes, now 4.5.)
 """
 
 from __future__ import annotations
 
-from functools import lru_cache
-
 import numpy as np
 
+
+#: Levels of surface area splits beyond the depth of a balanced tree (``ceil(log4 N)``);
+#: deeper levels split at the median, which bounds the depth (and the traversal stack).
+SAH_EXTRA_LEVELS = 6
+#: Chunks of a range's items in one axis' order between the cuts a surface area split prices
+#: (see :func:`sah_cuts`).
+SAH_BINS = 16
+#: Ranges of at most this many items price every cut.
+SAH_ALL_CUTS = 64
 
 #: A box of six float32 (``lo``, ``-hi``) as one numpy record.
 _RECORD = np.dtype((np.void, 24))
 
 
-def top_node_count(count):
-    """Nodes :func:`top_tree` makes over ``count`` items (the shape depends on the count only).
-
-    Args:
-        count: number of items (``>= 0``).
-
-    Returns:
-        ``int``, the number of nodes, the root included (1 for 0 to 4 items).
-    """
-    count = int(count)
-    if count < 0:
-        raise ValueError(f"the item count must be non-negative, got {count}")
-    return _subtree_nodes(count)
-
-
 def top_tree(item_ref, item_lo, item_hi, box_min, box_max, first_id):
     """A 4-wide tree over items (the patches' roots), built top-down, vectorized per level.
 
-    Each node's items are split at the median along the longest axis of their centres (the
-    first axis of the largest extent), the first ``ceil(n / 2)`` items in that axis' order
-    going left, and each half again along its own longest axis; the four quarters are the
-    children. A quarter of one item is that item, one of more items a node of the next level,
-    an empty quarter an :data:`~mi_bezier.exact.build.EMPTY` slot. A node of at most four items
-    takes them directly, in their order of the two splits, in its first slots. Node ids are
-    breadth-first from ``first_id`` (the root), each level's nodes numbered node by node,
-    child by child.
+    Each node's items are cut in two along the longest axis of their centres (the first axis
+    of the largest extent), at the cut of least surface area cost (:func:`_sah_splits`;
+    from level ``ceil(log4 N) + SAH_EXTRA_LEVELS`` on at the median, the first
+    ``ceil(n / 2)`` items going left), and each half again; the four parts are the children.
+    A part of one item is that item, one of more items a node of the next level, an empty
+    part an :data:`~mi_bezier.exact.build.EMPTY` slot. A node of at most four items takes them
+    directly: on the last level in their order of two median splits, in its first slots;
+    beside larger nodes of its level, in the slots of two median halvings (two items: slots 0
+    and 2). Node ids are breadth-first from ``first_id`` (the root), each level's nodes
+    numbered node by node, child by child.
 
-    Ties: items with equal centres along a split's axis are ordered by their index in the
+    Ties: items with equal centres along a cut's axis are ordered by their index in the
     input (the three axis orders come from one stable sort each, and every split keeps them
     stable), so of equal centres the lower indices go left.
 
     Args:
         item_ref: ``(N,)`` references of the items (stored as they are, as uint64).
         item_lo, item_hi: ``(N, 3)`` float32 boxes of the items (stored as they are).
-        box_min, box_max: ``(N, 3)`` float64 boxes (their centres order the split; finite).
+        box_min, box_max: ``(N, 3)`` float64 boxes (their centres order the cuts, their
+            areas price them; finite).
         first_id: id of the root node.
 
     Returns:
         ``(boxes (M, 6, 4) float32, refs (M, 4) uint64, levels)``: per node, its children's
         boxes (rows: low x, y, z, then high x, y, z; empty slots ``+inf`` / ``-inf``) and
-        references, ``M = top_node_count(N)`` nodes in id order, and the number of levels.
+        references, ``M`` nodes in id order (at most ``max(1, N - 1)``: every node but a
+        root of fewer than two items has two children or more), and the number of levels.
     """
     from .build import EMPTY          # not at the top: build.py may import this module
 
@@ -98,6 +97,16 @@ def top_tree(item_ref, item_lo, item_hi, box_min, box_max, first_id):
     for k in range(3):
         perms[k] = np.argsort(centre[:, k], kind="stable")
     centre = np.ascontiguousarray(centre.T)           # (3, N): rows contiguous
+    # The items' boxes scaled into [0, 1] (one scale for all axes, which keeps the areas'
+    # ratios), as (lo, -hi) rows of float32, for the surface area splits.
+    unit_box = np.empty((N, 6), np.float32)
+    if N:
+        low = box_min.min(axis=0)
+        size = float(np.max(box_max.max(axis=0) - low))
+        size = size if size > 0.0 else 1.0
+        unit_box[:, :3] = np.clip((box_min - low) / size, 0.0, 1.0)
+        unit_box[:, 3:] = -np.clip((box_max - low) / size, 0.0, 1.0)
+    sah_levels = int(np.ceil(np.log2(max(N, 1)) / 2.0)) + SAH_EXTRA_LEVELS
     scratch = np.empty((3, N), bool)                  # left_side, goes_left, goes_right
     n = N
     start, count = np.zeros(1, np.int64), np.array([N], np.int64)
@@ -114,16 +123,21 @@ def top_tree(item_ref, item_lo, item_hi, box_min, box_max, first_id):
             level_nodes.append((S, np.zeros(0, np.int64)))
             break
         part_start, part_count = start, count
-        for _ in range(2):
-            part_start, part_count = _split(perms, spare, n, part_start, part_count, centre,
-                                            scratch)
+        for smallest in (4, 2):       # a node of at most 4 items takes them: halves, then 1s
+            if len(level_nodes) < sah_levels:
+                axis, left = _sah_splits(perms, unit_box, n, part_start, part_count, centre,
+                                         smallest)
+            else:
+                axis, left = _median_splits(perms, part_start, part_count, centre)
+            part_start, part_count = _split(perms, spare, n, part_start, part_count, axis,
+                                            left, scratch)
             perms, spare = spare, perms
         # The parts come all first halves, then all second halves: quarter ``2 a + b`` of
         # node ``s`` is part ``(b * 2 + a) * S + s``.
         child_start = part_start.reshape(2, 2, S).transpose(2, 1, 0).reshape(-1)
         child_count = part_count.reshape(2, 2, S).transpose(2, 1, 0).reshape(-1)
-        # (The counts of a level's nodes differ by one at most, as halving keeps them so: here
-        # no node has fewer than 4 items, and one of 4 gets them as its quarters.)
+        # (A node of at most 4 items here, beside larger ones, is halved twice at the median:
+        # it gets them as its quarters.)
         single = np.flatnonzero(child_count == 1)                # slots, flat (4 S)
         level_single.append(single)
         level_items.append(perms[0, :n].take(child_start[single]))
@@ -172,8 +186,9 @@ def top_tree(item_ref, item_lo, item_hi, box_min, box_max, first_id):
     return boxes, np.concatenate(refs), len(refs)
 
 
-def _split(perms, out, n, start, count, centre, scratch):
-    """One round of median splits of the ranges ``[start, start + count)`` of ``perms``.
+def _split(perms, out, n, start, count, axis, left, scratch):
+    """One round of splits of the ranges ``[start, start + count)`` of ``perms``: range ``r``
+    sends the first ``left[r]`` of its items along axis ``axis[r]`` left.
 
     Args:
         perms: ``(3, N)`` item indices, the first ``n`` columns in use: the ranges, contiguous
@@ -182,26 +197,16 @@ def _split(perms, out, n, start, count, centre, scratch):
         out: ``(3, N)`` buffer that receives the split permutations.
         n: the columns in use.
         start, count: ``(R,)`` the ranges.
-        centre: ``(3, N)`` float64 centres of all items, a row per axis.
+        axis, left: ``(R,)`` each range's split (:func:`_median_splits`, :func:`_sah_splits`).
         scratch: ``(3, N)`` bool buffer.
 
     Returns:
-        ``(start, count)``: the ``2 R`` halves, in their order in ``out``: the left halves of
-        all ranges (the first ``ceil(count / 2)`` items of each along its longest axis), range
-        by range, then the right halves, every half in its former order (so still sorted
-        along every axis).
+        ``(start, count)``: the ``2 R`` parts, in their order in ``out``: the left parts of
+        all ranges, range by range, then the right parts, every part in its former order (so
+        still sorted along every axis).
     """
     N = perms.shape[1]
-    left = (count + 1) // 2
     right = count - left
-    # The axis of the largest extent of the centres: last minus first of each axis' slice.
-    split = np.flatnonzero(count > 1)
-    axis = np.zeros(start.size, np.int64)
-    if split.size:
-        first, last = start[split], start[split] + count[split] - 1
-        extent = [centre[k].take(perms[k].take(last)) - centre[k].take(perms[k].take(first))
-                  for k in range(3)]
-        axis[split] = _longest(extent)
     # The items of the left halves: the first ``left`` of each range in its axis' row.
     left_start = np.cumsum(left) - left
     n_left = int(left_start[-1] + left[-1]) if left.size else 0
@@ -219,6 +224,143 @@ def _split(perms, out, n, start, count, centre, scratch):
         np.take(row, np.flatnonzero(goes_right), out=out[k, n_left:n], mode="clip")
     right_start = n_left + np.cumsum(right) - right
     return np.concatenate([left_start, right_start]), np.concatenate([left, right])
+
+
+def _median_splits(perms, start, count, centre):
+    """The median split of each range: ``(axis, left)``, the axis of the largest extent of
+    the centres (last minus first of each axis' slice) and ``ceil(count / 2)``."""
+    axis = np.zeros(start.size, np.int64)
+    split = np.flatnonzero(count > 1)
+    if split.size:
+        first, last = start[split], start[split] + count[split] - 1
+        extent = [centre[k].take(perms[k].take(last)) - centre[k].take(perms[k].take(first))
+                  for k in range(3)]
+        axis[split] = _longest(extent)
+    return axis, (count + 1) // 2
+
+
+def sah_cuts(count):
+    """The cuts :func:`_sah_splits` prices for a range of ``count`` items, as the numbers of
+    items that go left: every cut (``1 .. count - 1``) for at most :data:`SAH_ALL_CUTS` items,
+    else ``1`` and ``count - 1`` (a single item at either end, such as a large patch whose
+    centre lies outside the others') and ``floor(i count / SAH_BINS)`` for
+    ``0 < i < SAH_BINS``, sorted, without repeats.
+
+    Args:
+        count: ``(R,)`` int64 counts (``>= 2``).
+
+    Returns:
+        ``(range, left)``: int64 arrays, the candidates of all ranges, range by range.
+    """
+    count = np.asarray(count, np.int64)
+    every = np.arange(1, SAH_ALL_CUTS)[None, :]
+    i = np.arange(1, SAH_BINS)
+    binned = np.concatenate([np.ones((count.size, 1), np.int64),
+                             (i * count[:, None]) // SAH_BINS, count[:, None] - 1], axis=1)
+    binned = np.pad(binned, ((0, 0), (0, every.shape[1] - binned.shape[1])), mode="edge")
+    left = np.where(count[:, None] <= SAH_ALL_CUTS, every, binned)
+    left.sort(axis=1)
+    keep = (left > 0) & (left < count[:, None])
+    keep[:, 1:] &= left[:, 1:] != left[:, :-1]
+    rows = np.broadcast_to(np.arange(count.size)[:, None], left.shape)
+    return rows[keep], left[keep]
+
+
+def _sah_splits(perms, unit_box, n, start, count, centre, smallest):
+    """The cut of least surface area cost of each range of more than ``smallest`` items, along
+    the longest axis of its centres (the others: :func:`_median_splits`): ``(axis, left)``.
+
+    The cuts priced are those of :func:`sah_cuts`, of the range's items in their order along
+    the axis; a cut's cost is ``area(left box) * left items + area(right box) * right items``
+    (every item costs the same). Of costs equal up to ``1e-5`` (relative; float32 boxes) the
+    cut nearest the middle wins, then the one of fewer items left, so that identical items
+    still halve. The items between two candidate cuts form a chunk (every item one where all
+    cuts are priced), the chunks' boxes come from one ``reduceat``, and the boxes left and
+    right of every cut from running unions over the chunks, laid out chunk by chunk (each
+    chunk index a ``(ranges, 6)`` block, padded with empty boxes).
+
+    Args:
+        perms, n, start, count: as :func:`_split`.
+        unit_box: ``(N, 6)`` float32 item boxes ``(lo, -hi)``, scaled into ``[0, 1]``
+            (``[-1, 0]`` for ``-hi``).
+        centre: ``(3, N)`` float64 centres.
+        smallest: ranges of at most this many items are not searched.
+    """
+    axis, left = _median_splits(perms, start, count, centre)
+    big = np.flatnonzero(count > smallest)
+    if not big.size:
+        return axis, left
+    # The items' boxes in the order of their range's axis (the longest of its centres).
+    ranges = np.flatnonzero(count > 0)
+    along = np.repeat(axis[ranges], count[ranges])
+    items = perms.reshape(-1).take(along * perms.shape[1] + np.arange(n))
+    item_box = np.empty((n + 1, 6), np.float32)
+    np.take(_records(unit_box), items, out=_records(item_box[:n]))
+    item_box[n] = np.inf                                         # the padding's empty box
+    b_count = count[big]
+    if b_count.max() <= SAH_ALL_CUTS:
+        # Every cut is a candidate: the chunks are the items.
+        width = int(b_count.max())
+        rank = np.arange(width)[:, None]
+        slot = np.where(rank < b_count, start[big] + rank, n)
+        n_left = np.where(rank[:-1] < b_count - 1, rank[:-1] + 1, 0)
+        chunk = item_box
+    else:
+        row, cut = sah_cuts(b_count)                  # row: index into big
+        # Chunks: every non-empty range from its start, the searched ones from each cut too.
+        first = np.searchsorted(big[row], ranges)
+        chunk_at = np.insert(cut, first, 0)                      # chunk start in its range
+        offsets = start[np.insert(big[row], first, ranges)] + chunk_at
+        # The searched ranges' chunks: chunk j of big range b at [j, b].
+        mine = np.insert(np.ones(cut.size, bool), first,
+                         np.isin(ranges, big, assume_unique=True))
+        b_row = np.insert(row, first, np.searchsorted(big, ranges))[mine]
+        per_row = np.bincount(b_row, minlength=big.size)
+        col = np.arange(b_row.size) - np.repeat(np.cumsum(per_row) - per_row, per_row)
+        width = int(per_row.max())
+        # Where each row's chunks are in the reduceat's output (padding: the empty box after
+        # it), chunk-major: the rows' chunks j are one contiguous (rows, 6) block.
+        slot = np.full((width, big.size), mine.size, np.int64)
+        slot[col, b_row] = np.flatnonzero(mine)
+        # Cut after chunk j: the items of chunks 0..j go left (chunk j + 1's start).
+        n_left = np.zeros((width, big.size), np.int64)
+        n_left[col, b_row] = chunk_at[mine]
+        n_left = n_left[1:]
+        chunk = np.empty((mine.size + 1, 6), np.float32)
+        chunk[-1] = np.inf
+        np.minimum.reduceat(item_box[:n], offsets, axis=0, out=chunk[:-1])
+    is_cut = n_left > 0
+    total = b_count[None, :]
+    gap = np.abs(2 * n_left - total)
+    n_left_f, n_right_f = n_left.astype(np.float32), (total - n_left).astype(np.float32)
+    rows = np.arange(big.size)
+    grid = _records(chunk).take(slot).view(np.float32).reshape(width, big.size, 6)
+    # Running unions along the chunks, left to right and right to left.
+    prefix, suffix = grid.copy(), grid.copy()
+    for j in range(1, width):
+        np.minimum(prefix[j - 1], prefix[j], out=prefix[j])
+        np.minimum(suffix[width - j], suffix[width - j - 1], out=suffix[width - j - 1])
+    with np.errstate(invalid="ignore"):                      # inf - inf on padding
+        e = -prefix[:-1, :, 3:] - prefix[:-1, :, :3]
+        cost = _area(e[..., 0], e[..., 1], e[..., 2]) * n_left_f
+        e = -suffix[1:, :, 3:] - suffix[1:, :, :3]
+        cost += _area(e[..., 0], e[..., 1], e[..., 2]) * n_right_f
+    cost[~is_cut] = np.inf
+    low = cost.min(axis=0)
+    tied = np.where(cost <= low * (1.0 + 1e-5), gap, np.iinfo(np.int64).max)
+    j = tied.argmin(axis=0)                          # nearest the middle, then fewest left
+    left[big] = n_left[j, rows]
+    return axis, left
+
+
+def _records(rows):
+    """``(M, 6)`` float32 rows as ``M`` 24-byte records (a view)."""
+    return rows.view(_RECORD).reshape(-1)
+
+
+def _area(dx, dy, dz):
+    """Half the surface area of boxes of extents ``dx, dy, dz``."""
+    return dx * dy + dy * dz + dz * dx
 
 
 def _small_nodes(perms, start, count, centre):
@@ -264,16 +406,3 @@ def _longest(extent):
     longest = np.where(extent[1] > extent[0], 1, 0)
     longest[extent[2] > np.maximum(extent[0], extent[1])] = 2
     return longest
-
-
-@lru_cache(maxsize=None)
-def _subtree_nodes(count):
-    """Nodes of the subtree over ``count`` items (see :func:`top_node_count`)."""
-    if count <= 4:
-        return 1
-    nodes = 1
-    for half in ((count + 1) // 2, count // 2):
-        for quarter in ((half + 1) // 2, half // 2):
-            if quarter > 1:
-                nodes += _subtree_nodes(quarter)
-    return nodes
