@@ -253,13 +253,18 @@ def sah_cuts(count):
         ``(range, left)``: int64 arrays, the candidates of all ranges, range by range.
     """
     count = np.asarray(count, np.int64)
-    every = np.arange(1, SAH_ALL_CUTS)[None, :]
-    i = np.arange(1, SAH_BINS)
-    binned = np.concatenate([np.ones((count.size, 1), np.int64),
-                             (i * count[:, None]) // SAH_BINS, count[:, None] - 1], axis=1)
-    binned = np.pad(binned, ((0, 0), (0, every.shape[1] - binned.shape[1])), mode="edge")
-    left = np.where(count[:, None] <= SAH_ALL_CUTS, every, binned)
-    left.sort(axis=1)
+    # Every cut: 1 .. count - 1; binned: 1, the bins' cuts, count - 1 (already ascending, as
+    # count > SAH_ALL_CUTS >= SAH_BINS), repeats dropped.
+    every = count <= SAH_ALL_CUTS
+    width = max(SAH_ALL_CUTS - 1, SAH_BINS + 1)
+    left = np.broadcast_to(np.arange(1, width + 1), (count.size, width)).copy()
+    big = np.flatnonzero(~every)
+    if big.size:
+        c = count[big, None]
+        binned = np.concatenate([np.ones_like(c), np.arange(1, SAH_BINS) * c // SAH_BINS,
+                                 c - 1], axis=1)
+        left[big, :SAH_BINS + 1] = binned
+        left[big, SAH_BINS + 1:] = 0
     keep = (left > 0) & (left < count[:, None])
     keep[:, 1:] &= left[:, 1:] != left[:, :-1]
     rows = np.broadcast_to(np.arange(count.size)[:, None], left.shape)
@@ -334,17 +339,18 @@ def _sah_splits(perms, unit_box, n, start, count, centre, smallest):
     gap = np.abs(2 * n_left - total)
     n_left_f, n_right_f = n_left.astype(np.float32), (total - n_left).astype(np.float32)
     rows = np.arange(big.size)
-    grid = _records(chunk).take(slot).view(np.float32).reshape(width, big.size, 6)
+    # Bound-major (6, chunks, ranges): every operation below runs over contiguous planes.
+    grid = np.ascontiguousarray(
+        _records(chunk).take(slot).view(np.float32).reshape(width, big.size, 6)
+        .transpose(2, 0, 1))
     # Running unions along the chunks, left to right and right to left.
-    prefix, suffix = grid.copy(), grid.copy()
+    prefix, suffix = grid, grid.copy()
     for j in range(1, width):
-        np.minimum(prefix[j - 1], prefix[j], out=prefix[j])
-        np.minimum(suffix[width - j], suffix[width - j - 1], out=suffix[width - j - 1])
+        np.minimum(prefix[:, j - 1], prefix[:, j], out=prefix[:, j])
+        np.minimum(suffix[:, width - j], suffix[:, width - j - 1], out=suffix[:, width - j - 1])
     with np.errstate(invalid="ignore"):                      # inf - inf on padding
-        e = -prefix[:-1, :, 3:] - prefix[:-1, :, :3]
-        cost = _area(e[..., 0], e[..., 1], e[..., 2]) * n_left_f
-        e = -suffix[1:, :, 3:] - suffix[1:, :, :3]
-        cost += _area(e[..., 0], e[..., 1], e[..., 2]) * n_right_f
+        cost = _half_area(prefix[:, :-1]) * n_left_f
+        cost += _half_area(suffix[:, 1:]) * n_right_f
     cost[~is_cut] = np.inf
     low = cost.min(axis=0)
     tied = np.where(cost <= low * (1.0 + 1e-5), gap, np.iinfo(np.int64).max)
@@ -358,9 +364,10 @@ def _records(rows):
     return rows.view(_RECORD).reshape(-1)
 
 
-def _area(dx, dy, dz):
-    """Half the surface area of boxes of extents ``dx, dy, dz``."""
-    return dx * dy + dy * dz + dz * dx
+def _half_area(box):
+    """Half the surface area of boxes ``(lo, -hi)`` stacked bound-major ``(6, ...)``."""
+    extent = box[3:] + box[:3]               # -(hi - lo)
+    return extent[0] * extent[1] + extent[1] * extent[2] + extent[2] * extent[0]
 
 
 def _small_nodes(perms, start, count, centre):
