@@ -124,3 +124,41 @@ def test03_reordered_queries_answer_as_traced(leaf_flatness):
     for name in kernel.STATISTICS:
         np.testing.assert_array_equal(lazy_stats[name].numpy(), replay_stats[name].numpy())
     np.testing.assert_array_equal(lazy_test.numpy(), X.test(ray, active).numpy())
+
+
+def test04_queries_in_an_evaluated_loop():
+    """Inside an evaluated loop (or conditional) Dr.Jit masks scatters by the active lanes,
+    and the scatter that answers reordered rays in their own order would leave entries
+    unwritten (the process crashed on out-of-range gathers). There the rays keep their order:
+    the active lanes get the answers of a query made outside, iteration by iteration, as
+    lanes leave the loop."""
+    T = types()
+    cp = load_bpt(TEAPOT)
+    X = ExactIntersector(cp)
+    o, d = random_rays(cp, COUNT, 6)
+    ray = jit_rays(o, d)
+    outside = [v.numpy() for v in X.intersect(ray)]
+    outside_test = X.test(ray).numpy()
+    assert outside[0].sum() > 1000
+    lanes = np.arange(COUNT) % 3
+    seen = []
+
+    def body(i, total):
+        assert ray_order.scatters_masked(T, COUNT) == (len(seen) > 0)
+        assert ray_order.coherent_order(T, T.Array3f(ray.o), T.Array3f(ray.d),
+                                        dr.full(T.Bool, True, COUNT)) is None or not seen
+        valid, t, uv, index = X.intersect(ray)
+        blocked = X.test(ray)
+        seen.append((valid.numpy(), t.numpy(), uv.numpy(), index.numpy(), blocked.numpy()))
+        return i + 1, total + dr.select(valid, 1, 0)
+
+    start = dr.zeros(mi.UInt32, COUNT)
+    dr.while_loop((start, dr.zeros(mi.UInt32, COUNT)),
+                  lambda i, total: i <= mi.UInt32(lanes), body, mode="evaluated")
+    assert len(seen) == 3
+    for iteration, got in enumerate(seen):
+        active = lanes >= iteration
+        for a, b in zip(got[:4], outside):
+            np.testing.assert_array_equal(a[..., active], b[..., active])
+        np.testing.assert_array_equal(got[4][active], outside_test[active])
+    assert not ray_order.scatters_masked(T, COUNT)

@@ -338,7 +338,9 @@ def trace_evaluated(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats
     them) and kind of query; at most :data:`REPLAY_RECORDINGS` such keys are kept.
 
     Rays in random order are traced in a coherent order
-    (:func:`~mi_bezier.exact.ray_order.coherent_order`) and answered in theirs.
+    (:func:`~mi_bezier.exact.ray_order.coherent_order`) and answered in theirs, except in the
+    body of an evaluated loop or conditional, where Dr.Jit masks the scatter that would answer
+    them (:func:`~mi_bezier.exact.ray_order.scatters_masked`).
 
     Args and returns: as :func:`trace`, and
         reorder: whether rays may be reordered for the traversal (the answers do not change).

@@ -76,9 +76,22 @@ def grouped(T, key) -> bool:
     return dr.count(key == following)[0] >= GROUPED_FRACTION * width
 
 
+def scatters_masked(T, width) -> bool:
+    """Whether Dr.Jit masks scatters to a wavefront of ``width`` here: in the body of an
+    evaluated loop or conditional it pushes the active lanes onto its mask stack, and a
+    scatter from an inactive lane does not happen. The answers of reordered rays go back to
+    the caller's order by such a scatter, so reordering must not happen there (measured: the
+    unwritten entries of that inverse permutation made out-of-range gathers, and the process
+    crashed). One scatter of ``width`` ones, counted."""
+    probe = dr.zeros(T.UInt32, width)
+    dr.scatter(probe, T.UInt32(1), dr.arange(T.UInt32, width))
+    return dr.count(probe == 0)[0] > 0
+
+
 def coherent_order(T, o, d, active):
     """A permutation that puts similar rays side by side, or ``None`` where the given order
-    is as good (few rays, or rays already grouped).
+    is as good (few rays, or rays already grouped) or must stay (where Dr.Jit masks
+    scatters: :func:`scatters_masked`).
 
     Args:
         T: the :class:`~mi_bezier.exact.kernel.Types` of the rays' backend.
@@ -89,7 +102,7 @@ def coherent_order(T, o, d, active):
         ``UInt32`` indices: position ``k`` of the new order holds ray ``order[k]``; or
         ``None``.
     """
-    if dr.width(o) < MIN_RAYS:
+    if dr.width(o) < MIN_RAYS or scatters_masked(T, dr.width(o)):
         return None
     key = cell_keys(T, o, d, active)
     dr.eval(key)
