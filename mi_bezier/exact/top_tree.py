@@ -304,44 +304,58 @@ def _sah_splits(perms, unit_box, n, start, count, centre, smallest):
     item_box[n] = np.inf                                         # the padding's empty box
     b_count = count[big]
     if b_count.max() <= SAH_ALL_CUTS:
-        # Every cut is a candidate: the chunks are the items.
-        width = int(b_count.max())
-        rank = np.arange(width)[:, None]
-        slot = np.where(rank < b_count, start[big] + rank, n)
-        n_left = np.where(rank[:-1] < b_count - 1, rank[:-1] + 1, 0)
-        chunk = item_box
-    else:
-        row, cut = sah_cuts(b_count)                  # row: index into big
-        # Chunks: every non-empty range from its start, the searched ones from each cut too.
-        first = np.searchsorted(big[row], ranges)
-        chunk_at = np.insert(cut, first, 0)                      # chunk start in its range
-        offsets = start[np.insert(big[row], first, ranges)] + chunk_at
-        # The searched ranges' chunks: chunk j of big range b at [j, b].
-        mine = np.insert(np.ones(cut.size, bool), first,
-                         np.isin(ranges, big, assume_unique=True))
-        b_row = np.insert(row, first, np.searchsorted(big, ranges))[mine]
-        per_row = np.bincount(b_row, minlength=big.size)
-        col = np.arange(b_row.size) - np.repeat(np.cumsum(per_row) - per_row, per_row)
-        width = int(per_row.max())
-        # Where each row's chunks are in the reduceat's output (padding: the empty box after
-        # it), chunk-major: the rows' chunks j are one contiguous (rows, 6) block.
-        slot = np.full((width, big.size), mine.size, np.int64)
-        slot[col, b_row] = np.flatnonzero(mine)
-        # Cut after chunk j: the items of chunks 0..j go left (chunk j + 1's start).
-        n_left = np.zeros((width, big.size), np.int64)
-        n_left[col, b_row] = chunk_at[mine]
-        n_left = n_left[1:]
-        chunk = np.empty((mine.size + 1, 6), np.float32)
-        chunk[-1] = np.inf
-        np.minimum.reduceat(item_box[:n], offsets, axis=0, out=chunk[:-1])
+        # Every cut is a candidate: the chunks are the items. Ranges of similar sizes are
+        # priced together, so that the rows are padded little.
+        bucket = np.minimum(np.ceil(np.log2(b_count)).astype(np.int64), 6)
+        for size in np.unique(bucket):
+            rows = np.flatnonzero(bucket == size)
+            width = int(b_count[rows].max())
+            rank = np.arange(width)[:, None]
+            slot = np.where(rank < b_count[rows], start[big[rows]] + rank, n)
+            n_left = np.where(rank[:-1] < b_count[rows] - 1, rank[:-1] + 1, 0)
+            left[big[rows]] = _cheapest_cut(item_box, slot, n_left, b_count[rows])
+        return axis, left
+    row, cut = sah_cuts(b_count)                      # row: index into big
+    # Chunks: every non-empty range from its start, the searched ones from each cut too.
+    first = np.searchsorted(big[row], ranges)
+    chunk_at = np.insert(cut, first, 0)                          # chunk start in its range
+    offsets = start[np.insert(big[row], first, ranges)] + chunk_at
+    # The searched ranges' chunks: chunk j of big range b at [j, b].
+    mine = np.insert(np.ones(cut.size, bool), first, np.isin(ranges, big, assume_unique=True))
+    b_row = np.insert(row, first, np.searchsorted(big, ranges))[mine]
+    per_row = np.bincount(b_row, minlength=big.size)
+    col = np.arange(b_row.size) - np.repeat(np.cumsum(per_row) - per_row, per_row)
+    width = int(per_row.max())
+    # Where each row's chunks are in the reduceat's output (padding: the empty box after it),
+    # chunk-major: the rows' chunks j are one contiguous (rows, 6) block.
+    slot = np.full((width, big.size), mine.size, np.int64)
+    slot[col, b_row] = np.flatnonzero(mine)
+    # Cut after chunk j: the items of chunks 0..j go left (chunk j + 1's start).
+    n_left = np.zeros((width, big.size), np.int64)
+    n_left[col, b_row] = chunk_at[mine]
+    chunk = np.empty((mine.size + 1, 6), np.float32)
+    chunk[-1] = np.inf
+    np.minimum.reduceat(item_box[:n], offsets, axis=0, out=chunk[:-1])
+    left[big] = _cheapest_cut(chunk, slot, n_left[1:], b_count)
+    return axis, left
+
+
+def _cheapest_cut(chunk, slot, n_left, total):
+    """The cheapest cut of each of ``R`` ranges (see :func:`_sah_splits`): its items left.
+
+    Args:
+        chunk: ``(C + 1, 6)`` float32 boxes ``(lo, -hi)`` of the chunks, the last one empty.
+        slot: ``(W, R)`` each range's chunks in order (padding: ``C``).
+        n_left: ``(W - 1, R)`` items left of the cut after each chunk (0: no cut there).
+        total: ``(R,)`` items of each range.
+    """
+    width, ranges = slot.shape
     is_cut = n_left > 0
-    total = b_count[None, :]
+    total = total[None, :]
     gap = np.abs(2 * n_left - total)
-    n_left_f, n_right_f = n_left.astype(np.float32), (total - n_left).astype(np.float32)
-    rows = np.arange(big.size)
     # Bound-major (6, chunks, ranges): every operation below runs over contiguous planes.
     grid = np.ascontiguousarray(
-        _records(chunk).take(slot).view(np.float32).reshape(width, big.size, 6)
+        _records(chunk).take(slot).view(np.float32).reshape(width, ranges, 6)
         .transpose(2, 0, 1))
     # Running unions along the chunks, left to right and right to left.
     prefix, suffix = grid, grid.copy()
@@ -349,14 +363,13 @@ def _sah_splits(perms, unit_box, n, start, count, centre, smallest):
         np.minimum(prefix[:, j - 1], prefix[:, j], out=prefix[:, j])
         np.minimum(suffix[:, width - j], suffix[:, width - j - 1], out=suffix[:, width - j - 1])
     with np.errstate(invalid="ignore"):                      # inf - inf on padding
-        cost = _half_area(prefix[:, :-1]) * n_left_f
-        cost += _half_area(suffix[:, 1:]) * n_right_f
+        cost = _half_area(prefix[:, :-1]) * n_left.astype(np.float32)
+        cost += _half_area(suffix[:, 1:]) * (total - n_left).astype(np.float32)
     cost[~is_cut] = np.inf
     low = cost.min(axis=0)
     tied = np.where(cost <= low * (1.0 + 1e-5), gap, np.iinfo(np.int64).max)
-    j = tied.argmin(axis=0)                          # nearest the middle, then fewest left
-    left[big] = n_left[j, rows]
-    return axis, left
+    best = tied.argmin(axis=0)                       # nearest the middle, then fewest left
+    return n_left[best, np.arange(ranges)]
 
 
 def _records(rows):
