@@ -173,13 +173,12 @@ def top_tree(item_ref, item_lo, item_hi, box_min, box_max, first_id):
     below = None
     for level in reversed(range(len(sizes))):
         slots = np.full((4 * sizes[level], 6), np.inf, np.float32)
-        records = slots.view(_RECORD).reshape(-1)
-        records[level_single[level]] = np.take(item_box, level_items[level], axis=0).view(
-            _RECORD).reshape(-1)
+        records = _records(slots)
+        records[level_single[level]] = _records(np.take(item_box, level_items[level], axis=0))
         if below is not None:
             v = below.reshape(-1, 4, 6)
             union = np.minimum(np.minimum(v[:, 0], v[:, 1]), np.minimum(v[:, 2], v[:, 3]))
-            records[level_nodes[level][1]] = union.view(_RECORD).reshape(-1)
+            records[level_nodes[level][1]] = _records(union)
         boxes[offsets[level]:offsets[level + 1]] = slots.reshape(-1, 4, 6).transpose(0, 2, 1)
         below = slots
     np.negative(boxes[:, 3:], out=boxes[:, 3:])
@@ -306,7 +305,7 @@ def _sah_splits(perms, unit_box, n, start, count, centre, smallest):
     if b_count.max() <= SAH_ALL_CUTS:
         # Every cut is a candidate: the chunks are the items. Ranges of similar sizes are
         # priced together, so that the rows are padded little.
-        bucket = np.minimum(np.ceil(np.log2(b_count)).astype(np.int64), 6)
+        bucket = np.ceil(np.log2(b_count)).astype(np.int64)
         for size in np.unique(bucket):
             rows = np.flatnonzero(bucket == size)
             width = int(b_count[rows].max())
