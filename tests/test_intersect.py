@@ -392,6 +392,23 @@ def test09_scales_and_transforms(leaf_flatness):
 
 
 @FLATNESS
+def test22_far_from_the_origin(leaf_flatness):
+    """Models whose coordinates are much larger than their size, seen from nearby: the root
+    acceptance follows the float32 rounding of coordinates relative to the ray's origin, not
+    the origin's magnitude, so silhouettes do not widen (accepting residuals up to 1e-6 of
+    the origin's magnitude, the teapot at 1e5 had 228 of 4,000 rays hit beside it). The
+    reference gets the same float32 control points and rays."""
+    cp0 = teapot()
+    for scale, shift in ((1.0, 1e4), (1.0, 1e5), (1e-3, 100.0)):
+        cp = (cp0 * scale + shift).astype(np.float32).astype(np.float64)
+        o, d = (a.astype(np.float32).astype(np.float64) for a in camera_rays(cp, 2000, 11))
+        ref = reference.intersect(cp, o, d)
+        valid, t, _, _ = trace(ExactIntersector(cp, leaf_flatness=leaf_flatness), o, d)
+        compare(f"teapot x{scale:g} +{shift:g}", cp, o, d, valid, t, ref, max_rel_dt=1e-4,
+                max_bad_fraction=0.0)
+
+
+@FLATNESS
 def test10_grazing_rays(leaf_flatness):
     """Rays nearly tangent to the parabolic cylinder: no holes, no false hits."""
     a = 1.0
@@ -487,6 +504,18 @@ def test12_degenerate_rays_and_maxt(leaf_flatness):
     assert np.all(X.test(ray).numpy() == valid3)
     ray.d = -ray.d
     assert not X.intersect(ray)[0].numpy().any()
+    # Directions of any length (their squares would underflow or overflow float32): the
+    # same hits, at t in units of d.
+    for scale in (1e-30, 1e30):
+        v4, t4, _, _ = trace(X, o3, d3 * scale)
+        assert np.all(v4 == valid3)
+        t_ref = trace(X, o3, d3)[1][valid3]
+        assert np.allclose(t4[valid3] * scale, t_ref, rtol=1e-4)
+    # No rays: empty answers (Dr.Jit cannot trace the loop at width 0).
+    empty = dr.zeros(mi.Ray3f, 0)
+    for evaluate in (True, False):
+        assert [dr.width(a) for a in X.intersect(empty, evaluate=evaluate)] == [0, 0, 0, 0]
+        assert dr.width(X.test(empty, evaluate=evaluate)) == 0
 
 
 @FLATNESS

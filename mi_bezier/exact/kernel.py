@@ -85,7 +85,11 @@ INTERIOR_MARGIN = 0.05
 #: rounding so that a ray aimed at a shared edge finds one of the two patches, narrow enough
 #: not to widen open borders visibly.
 BORDER_MARGIN = 1e-4
-#: Residual tolerance: relative to the leaf diagonal, plus float32 rounding of the projection.
+#: Residual tolerance: relative to the leaf diagonal, plus float32 rounding of the projection,
+#: relative to the net's distance from the ray's origin along the ray (the control points
+#: are taken relative to the origin, which rounds them by that distance's ulps, not the
+#: origin's: a tolerance that grew with the origin's magnitude widened the silhouettes of a
+#: model far from the world's origin by up to 1e-6 of that magnitude).
 RESIDUAL_RELATIVE = 4e-6
 RESIDUAL_ROUNDING = 1e-6
 
@@ -306,13 +310,20 @@ def trace(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats=None):
         invalid lanes have ``u = v = 0`` and patch 0.
     """
     T = B.types
+    if _ray_count(o, d, maxt, active) == 0:
+        return _no_rays(T, stats)
     o, d, maxt, active = _broadcast(T, o, d, maxt, active)
 
-    length = dr.norm(d)
+    # The length of ``d`` from ``d`` scaled by its largest component: its squares would
+    # underflow for directions below ~1e-19 (and overflow above ~1e19).
+    d_scale = dr.max(dr.abs(d))
+    d_unit = d / dr.select(d_scale > 0.0, d_scale, 1.0)
+    unit_length = dr.norm(d_unit)
+    length = unit_length * d_scale
     finite = dr.isfinite(o.x) & dr.isfinite(o.y) & dr.isfinite(o.z) & dr.isfinite(length)
     active &= finite & (length > 0.0) & ~(maxt <= 0.0) & ~dr.isnan(maxt)
     length = dr.select(active, length, 1.0)
-    dn = dr.select(active, d / length, T.Array3f(0, 0, 1))
+    dn = dr.select(active, d_unit / unit_length, T.Array3f(0, 0, 1))
     o = dr.select(active, o, 0.0)
     n1, n2 = orthonormal_basis(dn, T.Array3f)
     # Safe reciprocal for the slab tests: no 0 · inf = NaN.
@@ -352,6 +363,8 @@ def trace_evaluated(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats
     # an ``active`` of True) and arrays mapped from numpy (whose alignment changes the
     # kernel's loads) made Dr.Jit record again for many calls.
     T = B.types
+    if _ray_count(o, d, maxt, active) == 0:
+        return _no_rays(T, stats)
     o, d, maxt, active = _broadcast(T, o, d, maxt, active)
     width = dr.width(active)
     # Rays in random order are sorted so that a SIMD packet holds similar rays.
@@ -375,9 +388,25 @@ def trace_evaluated(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats
 
 def _broadcast(T, o, d, maxt, active):
     """The query's inputs at the rays' common width (literals and width-1 arrays widened)."""
-    width = dr.width((o, d, maxt, active))
+    width = _ray_count(o, d, maxt, active)
     o, d = dr.zeros(T.Array3f, width) + o, dr.zeros(T.Array3f, width) + d
     return o, d, dr.zeros(T.Float, width) + maxt, active | dr.zeros(T.Bool, width)
+
+
+def _ray_count(o, d, maxt, active):
+    """The rays' common width: 0 where an input is empty (Dr.Jit widens width-1 arrays and
+    literals, but not to 0)."""
+    if 0 in [dr.width(x) for x in (o, d, maxt, active)]:
+        return 0
+    return dr.width((o, d, maxt, active))             # raises on ragged inputs
+
+
+def _no_rays(T, stats):
+    """The answer of :func:`trace` to no rays (Dr.Jit cannot trace the loop at width 0)."""
+    if stats is not None:
+        stats.update({name: dr.zeros(T.UInt32, 0) for name in STATISTICS})
+    return (dr.zeros(T.Bool, 0), dr.zeros(T.Float, 0), dr.zeros(T.Float, 0),
+            dr.zeros(T.Float, 0), dr.zeros(T.UInt32, 0))
 
 
 #: Frozen traversals kept by :func:`trace_evaluated` (one per layout and kind of query; the
@@ -660,7 +689,7 @@ def _visit_leaf(B, leaf, sub, entry_t, ray, hit, stack, stack_sub, sp, any_hit=F
     # ---- Cull: the convex hull of the projected control points must contain the ray ----
     x_lo, x_hi, y_lo, y_hi, z_lo, z_hi = q.bounds()
     tol = RESIDUAL_RELATIVE * diagonal * _fmin(rect.side, B.tolerance_side) + \
-        RESIDUAL_ROUNDING * (ray.o_scale + _fmax(dr.abs(z_lo), dr.abs(z_hi)))
+        RESIDUAL_ROUNDING * _fmax(dr.abs(z_lo), dr.abs(z_hi))
     candidate = (x_lo <= tol) & (x_hi >= -tol) & (y_lo <= tol) & (y_hi >= -tol) & \
         (z_hi > 0.0) & (z_lo <= hit.t)
     candidate &= ~_separated(q.x, q.y, tol)
