@@ -37,6 +37,10 @@ BAD_FILES = [
     ("zero_count", "0\n", 1, "positive"),
     ("negative_count", "-3\n" + PATCH, 1, "positive"),
     ("second_patch_bad", "2\n" + PATCH + "1 1\n0 0 0\n1 0 0\n0 1 0\n1 1 q\n", 11, "patch 1"),
+    # Python's float() and int() would read these (as 10, and as 1 and 2).
+    ("underscore", "1\n1 1\n0 0 0\n1_0 0 0\n0 1 0\n1 1 0\n", 4, "'1_0'"),
+    ("arabic_indic_digit", "\u0661\n" + PATCH, 1, "'\u0661'"),
+    ("fullwidth_digit", "1\n1 1\n0 0 0\n1 0 0\n0 \uff12 0\n1 1 0\n", 5, "'\uff12'"),
 ]
 
 
@@ -175,7 +179,7 @@ def test09_ill_typed_parameter_xml(variant_llvm_ad_rgb, body, key):
         mi.load_string(xml_scene(body))
 
 
-@pytest.mark.parametrize("value", [0.0, -1e-3, float("nan")])
+@pytest.mark.parametrize("value", [0.0, -1e-3, float("nan"), float("inf")])
 def test10_bad_max_error(variant_llvm_ad_rgb, value):
     with pytest.raises(Exception, match="max_error"):
         mi.load_dict({"type": "bezier", "bpt": GOOD, "max_error": value})
@@ -213,6 +217,47 @@ def test13_control_points_not_finite(variant_llvm_ad_rgb, bad):
     cp[2, 1, 3, 0] = bad
     with pytest.raises(Exception, match="patch 2 are not finite"):
         mi.load_dict({"type": "bezier", "control_points": mi.TensorXf(cp)})
+
+
+def test13b_beyond_float32_names_file_and_patch(variant_llvm_ad_rgb, tmp_path):
+    """Finite in the file, but infinite in float32 (which both backends store): refused with
+    the file and patch named; the exact intersector refuses such arrays too. The file itself
+    reads and writes back exactly (its text keeps float64)."""
+    path = tmp_path / "huge.bpt"
+    path.write_text("2\n" + PATCH + "1 1\n0 0 0\n1 0 0\n0 1e39 0\n1 1 0\n")
+    with pytest.raises(Exception, match=r"huge\.bpt: control_points of patch 1 exceed the "
+                                        r"float32 range"):
+        mi.load_dict({"type": "bezier", "filename": str(path)})
+    cp = load_bpt(path)
+    write_bpt(tmp_path / "back.bpt", cp)
+    np.testing.assert_array_equal(load_bpt(tmp_path / "back.bpt"), cp)
+    with pytest.raises(ValueError, match="patch 1 exceed the float32 range"):
+        mi_bezier.ExactIntersector(cp)
+
+
+@pytest.mark.parametrize("case", ["one point", "one point, max_error", "scale 0", "nan",
+                                  "overflow"])
+def test13c_nothing_to_render_is_an_error(variant_llvm_ad_rgb, tmp_path, case):
+    """Patches that all collapse to one point (in the file, or by ``to_world``) and a
+    ``to_world`` that is not finite or overflows float32 are refused at loading, naming the
+    file, instead of loading an empty or infinite shape that fails later in a render."""
+    path = tmp_path / "model.bpt"
+    text = {"one point": "1\n1 1\n" + "2 3 4\n" * 4, "overflow": "1\n1 1\n0 0 0\n100 0 0\n"
+            "0 1 0\n1 1 0\n"}
+    path.write_text(text.get(case.split(",")[0], GOOD))
+    props = {"type": "bezier", "filename": str(path)}
+    if case == "one point, max_error":
+        props["max_error"] = 1e-3
+    if case == "scale 0":
+        props["to_world"] = mi.ScalarTransform4f().scale(0.0)
+    if case == "nan":
+        props["to_world"] = mi.ScalarTransform4f().translate([float("nan"), 0.0, 0.0])
+    if case == "overflow":
+        props["to_world"] = mi.ScalarTransform4f().scale(1e37)     # 100 -> 1e39
+    words = {"nan": "to_world is not finite", "overflow": "beyond the float32 range"}
+    with pytest.raises(Exception, match=words.get(case, "model.bpt: all control points are "
+                                                        "one point")):
+        mi.load_dict(props)
 
 
 # ---- Degree elevation and round trip ----

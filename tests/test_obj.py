@@ -447,6 +447,8 @@ BAD = [
     ("cstype_unknown", "cstype nurbs\n", 1, "cstype must be"),
     ("cstype_empty", "cstype\n", 1, "cstype must be"),
     ("vertex_text", "v 0 0 zero\n", 1, "found 'zero'"),
+    ("vertex_underscore", "v 0 0 1_0\n", 1, "found '1_0'"),
+    ("index_fullwidth", HEAD + QUAD.replace("1 2 3 4", "1 2 \uff13 4"), 7, "found '\uff13'"),
     ("vertex_nan", "v 0 nan 0\n", 1, "not finite"),
     ("vertex_count", "v 0 0\n", 1, "got 2 numbers"),
     ("deg_text", "deg a 1\n", 1, "found 'a'"),

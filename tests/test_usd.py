@@ -506,6 +506,22 @@ def test13_bad_patches(tmp_path, name, change, words):
     assert isinstance(e.value, PatchFileError)
 
 
+def test13b_range_of_another_type(tmp_path):
+    """A ``uRange`` authored with another type than ``double2`` (here an array, in the
+    file's text) is an error naming the file and prim."""
+    path = tmp_path / "range.usda"
+    points = ", ".join(f"({i}, {j}, 0)" for i in range(4) for j in range(4))
+    path.write_text("#usda 1.0\ndef NurbsPatch \"p\" {\n    int uVertexCount = 4\n"
+                    "    int vVertexCount = 4\n    int uOrder = 4\n    int vOrder = 4\n"
+                    "    double[] uKnots = [0, 0, 0, 0, 1, 1, 1, 1]\n"
+                    "    double[] vKnots = [0, 0, 0, 0, 1, 1, 1, 1]\n"
+                    "    double2[] uRange = [(0, 1)]\n"
+                    f"    point3f[] points = [{points}]\n}}\n")
+    with pytest.raises(UsdError, match="uRange must be two numbers") as e:
+        load_usd(str(path))
+    assert str(e.value).startswith(f"{path}: /p: ")
+
+
 def test14_bad_files(tmp_path):
     missing = str(tmp_path / "missing.usda")
     with pytest.raises(UsdError, match="cannot read the file") as e:

@@ -24,9 +24,12 @@ from . import patch as patch_math
 
 #: Floats per patch in a flat buffer: 16 points × 3 coordinates.
 FLOATS_PER_PATCH = 48
+#: The largest float32: control points beyond it would be stored as infinities.
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
-def validate(control_points, where: str = "control_points", copy: bool = True) -> np.ndarray:
+def validate(control_points, where: str = "control_points", copy: bool = True,
+             float32_range: bool = True) -> np.ndarray:
     """Control points as a float64 ``(N, 4, 4, 3)`` array, checked.
 
     Args:
@@ -36,13 +39,16 @@ def validate(control_points, where: str = "control_points", copy: bool = True) -
         copy: ``False`` returns ``control_points`` itself when it already is a C-contiguous
             float64 ``(N, 4, 4, 3)`` array (large models, 384 MB per 10^6 patches, are then
             not duplicated); otherwise the result is a new array.
+        float32_range: refuse values beyond the float32 range, which the backends would
+            store as infinities (``False`` for the patch file writers, whose text keeps
+            float64).
 
     Returns:
         A float64 array of shape ``(N, 4, 4, 3)``, ``N >= 1``.
 
     Raises:
-        ValueError: not numbers, wrong shape, no patches, or non-finite values (naming the
-            first bad patch).
+        ValueError: not numbers, wrong shape, no patches, or values that are not finite or
+            beyond the float32 range (naming the first bad patch).
     """
     array = control_points
     if copy or not (isinstance(array, np.ndarray) and array.dtype == np.float64
@@ -52,7 +58,7 @@ def validate(control_points, where: str = "control_points", copy: bool = True) -
         except (TypeError, ValueError) as e:
             raise ValueError(f"{where}: control_points must be an array of numbers "
                              f"({e})") from None
-    return _checked(array, where)
+    return _checked(array, where, float32_range)
 
 
 class ControlPoints:
@@ -252,22 +258,28 @@ def surface(P, u, v, scale):
     return S, S_u, S_v, patch_math.normal(P, u, v, S_u, S_v, scale)
 
 
-def _checked(array, where):
-    """``array`` (a float numpy array) reshaped to ``(N, 4, 4, 3)`` and checked."""
+def _checked(array, where, float32_range=True):
+    """``array`` (a float numpy array) reshaped to ``(N, 4, 4, 3)`` and checked (finite, and
+    with ``float32_range`` within it)."""
     if array.ndim == 1 and array.size % FLOATS_PER_PATCH == 0:
         array = array.reshape(-1, 4, 4, 3)
     if array.ndim != 4 or array.shape[1:] != (4, 4, 3) or array.shape[0] == 0:
         raise ValueError(f"{where}: control_points must have shape (N, 4, 4, 3) with N >= 1, "
                          f"got {array.shape}")
-    step = 1 << 16  # patches per finiteness check: bounded temporary memory
+    largest = FLOAT32_MAX if float32_range else np.finfo(np.float64).max
+    step = 1 << 16  # patches per check: bounded temporary memory
     for start in range(0, array.shape[0], step):
         chunk = array[start:start + step]
-        # One reduction over the whole chunk (numpy reduces a short inner axis slowly); the
-        # patch is looked for only when there is one to name.
-        if np.isfinite(chunk).all():
+        # Reductions over the whole chunk (numpy reduces a short inner axis slowly; NaN
+        # propagates through both and fails the comparison); the patch is looked for only
+        # when there is one to name.
+        if -largest <= chunk.min() and chunk.max() <= largest:
             continue
-        finite = np.isfinite(chunk).reshape(-1, FLOATS_PER_PATCH).all(axis=1)
-        bad = start + int(np.flatnonzero(~finite)[0])
+        fits = (np.abs(chunk) <= largest).reshape(-1, FLOATS_PER_PATCH).all(axis=1)
+        bad = start + int(np.flatnonzero(~fits)[0])
+        if np.isfinite(array[bad]).all():
+            raise ValueError(f"{where}: control_points of patch {bad} exceed the float32 "
+                             f"range (|x| > {FLOAT32_MAX:.4g}), which both backends use")
         raise ValueError(f"{where}: control_points of patch {bad} are not finite")
     return array
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..core import patches
 from ..core.basis import elevate
-from .model import PatchFileError, read_file
+from .model import PatchFileError, number_token, read_file
 
 
 class BptError(PatchFileError):
@@ -79,7 +79,7 @@ def write_bpt(filename, control_points) -> None:
         filename: path of the file to write.
         control_points: array of shape ``(N, 4, 4, 3)``.
     """
-    P = patches.validate(control_points, os.fspath(filename))
+    P = patches.validate(control_points, os.fspath(filename), float32_range=False)
     lines = [str(P.shape[0])]
     for patch in P:
         lines.append("3 3")
@@ -117,7 +117,7 @@ class _Tokens:
     def integer(self, what: str) -> int:
         token = self._next(what)
         try:
-            return int(token)
+            return int(number_token(token))
         except ValueError:
             raise BptError(f"{self.filename}:{self.line}: expected {what} (an integer), "
                            f"found '{token}'") from None
@@ -125,7 +125,7 @@ class _Tokens:
     def real(self, what: str) -> float:
         token = self._next(what)
         try:
-            value = float(token)
+            value = float(number_token(token))
         except ValueError:
             raise BptError(f"{self.filename}:{self.line}: expected {what} (a number), "
                            f"found '{token}'") from None

@@ -12,6 +12,15 @@ class PatchFileError(ValueError):
     """A patch file that cannot be read; the message names the file and the line or patch."""
 
 
+def number_token(token: str) -> str:
+    """``token`` if it may be a number of a patch file, else ``ValueError``: Python's
+    ``float`` and ``int`` also read underscores between digits (``1_0`` is 10) and digits of
+    other scripts, which no patch format allows."""
+    if "_" in token or not token.isascii():
+        raise ValueError(token)
+    return token
+
+
 @dataclass
 class PatchModel:
     """Bicubic Bezier patches read from a file.

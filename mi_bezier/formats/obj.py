@@ -60,7 +60,7 @@ import os
 import numpy as np
 
 from ..core import basis, patches
-from .model import PatchFileError, PatchModel, read_file
+from .model import PatchFileError, PatchModel, number_token, read_file
 
 
 class ObjError(PatchFileError):
@@ -118,7 +118,7 @@ def write_obj(filename, control_points, name: str | None = None) -> None:
         ValueError: for invalid control points or a name with whitespace or ``#``.
     """
     filename = os.fspath(filename)
-    P = patches.validate(control_points, filename)
+    P = patches.validate(control_points, filename, float32_range=False)
     if name is not None and (not name or any(c.isspace() for c in name) or "#" in name):
         raise ValueError(f"{filename}: an OBJ group name must be non-empty, without "
                          f"whitespace or '#', got {name!r}")
@@ -447,7 +447,7 @@ class _Reader:
 
     def real(self, line, token, what):
         try:
-            value = float(token)
+            value = float(number_token(token))
         except ValueError:
             raise self.error(line, f"expected a number ({what}), found '{token}'") from None
         if not math.isfinite(value):
@@ -456,6 +456,6 @@ class _Reader:
 
     def integer(self, line, token, what):
         try:
-            return int(token)
+            return int(number_token(token))
         except ValueError:
             raise self.error(line, f"expected an integer ({what}), found '{token}'") from None

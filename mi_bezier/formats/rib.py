@@ -143,7 +143,7 @@ def write_rib(filename, control_points) -> None:
         control_points: array of shape ``(N, 4, 4, 3)``.
     """
     filename = os.fspath(filename)
-    P = patches.validate(control_points, filename)
+    P = patches.validate(control_points, filename, float32_range=False)
     lines = ["##RenderMan RIB",
              f"# {P.shape[0]} bicubic Bezier patches; point 4*v + u of a Patch is P[u][v]",
              "AttributeBegin",

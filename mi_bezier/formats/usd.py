@@ -190,7 +190,7 @@ def write_usd(filename, control_points, name: str = "patches", per_patch: bool =
     extension = os.path.splitext(filename)[1].lower()
     if extension not in _WRITABLE:
         raise ValueError(f"{filename}: USD files end in {', '.join(_WRITABLE)}")
-    P = patch_arrays.validate(control_points, filename)
+    P = patch_arrays.validate(control_points, filename, float32_range=False)
     if np.abs(P).max() > np.finfo(np.float32).max:
         raise ValueError(f"{filename}: control points beyond float32's range cannot be "
                          "stored in USD's point3f points")
@@ -334,7 +334,11 @@ def _direction(patch, d: str, code, where: str) -> dict:
         raise UsdError(f"{where}: {domain} is empty")
     t_range = None
     if value["range"] is not None:
-        t0, t1 = (float(x) for x in value["range"])
+        try:
+            t0, t1 = (float(x) for x in value["range"])
+        except (TypeError, ValueError):
+            raise UsdError(f"{where}: {names['range']} must be two numbers, got "
+                           f"{value['range']!r}") from None
         if not (math.isfinite(t0) and math.isfinite(t1) and t0 < t1):
             raise UsdError(f"{where}: {names['range']} ({t0!r}, {t1!r}) is empty or not "
                            "finite")

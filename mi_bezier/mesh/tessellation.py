@@ -131,8 +131,12 @@ def default_max_error(control_points) -> float:
     """The default tolerance: :data:`DEFAULT_RELATIVE_ERROR` times the bounding-box diagonal
     of ``control_points`` (an array or a :class:`~mi_bezier.core.patches.ControlPoints`,
     read in chunks)."""
-    lo, hi = patches.source(control_points).bounds()
-    return DEFAULT_RELATIVE_ERROR * float(np.linalg.norm(hi - lo))
+    return default_max_error_of_bounds(*patches.source(control_points).bounds())
+
+
+def default_max_error_of_bounds(lo, hi) -> float:
+    """:func:`default_max_error` of control points whose bounding box is ``(lo, hi)``."""
+    return DEFAULT_RELATIVE_ERROR * float(np.linalg.norm(np.asarray(hi) - np.asarray(lo)))
 
 
 def leaf_test(max_error: float | None, screen=None):

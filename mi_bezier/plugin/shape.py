@@ -23,7 +23,7 @@ from ..formats import load_patches, reader_for
 from ..formats.bpt import parse_bpt
 from ..exact import ExactIntersector
 from ..mesh import tessellation as _tessellation
-from ..mesh.tessellation import default_max_error, tessellate
+from ..mesh.tessellation import default_max_error_of_bounds, tessellate
 from . import records
 from .variants import is_instance, variant_class
 
@@ -113,16 +113,21 @@ class BezierShapeBase:
     def __init__(self, props):
         _llvm.check_loaded(mi.variant())
         self._where = f"bezier shape '{props.id()}'" if props.id() else "bezier shape"
+        #: What errors about the patches name: the shape, and its file where it has one.
+        self._source_name = self._where
         self._check_properties(props)
         self.patch_groups = {}
         to_world = props.get("to_world", None)
         matrix = np.array(to_world.matrix, dtype=np.float64) if to_world is not None \
             else np.eye(4)
+        if not np.isfinite(matrix).all():
+            raise ValueError(f"{self._where}: to_world is not finite")
         if not np.allclose(matrix[3], [0, 0, 0, 1]):
             raise ValueError(f"{self._where}: to_world must be affine (no projection)")
         max_error = props.get("max_error", None)
-        if max_error is not None and not max_error > 0.0:
-            raise ValueError(f"{self._where}: max_error must be positive, got {max_error}")
+        if max_error is not None and not 0.0 < max_error < np.inf:
+            raise ValueError(f"{self._where}: max_error must be a positive finite number, "
+                             f"got {max_error}")
         # The differentiable scene parameter, and the shape's only copy of the control
         # points: object space, float32, (N, 4, 4, 3).
         self._control_points_param = self._read_patches(props)
@@ -130,10 +135,14 @@ class BezierShapeBase:
         self._patch_shape = tuple(self._control_points_param.shape)
         self._view_parameter()
         source = self.patch_source()
+        bounds = self._checked_bounds(source)
         if max_error is None:
-            max_error = default_max_error(source)
+            max_error = default_max_error_of_bounds(*bounds)
         mesh = build_apart(lambda: tessellate(source, max_error))
         del source
+        if mesh.faces.shape[0] == 0:
+            raise ValueError(f"{self._source_name}: the patches have no area (each is a point "
+                             "or a curve): nothing to render")
 
         mi.Mesh.__init__(self, props.id() or "bezier", mesh.positions.shape[0], mesh.faces.shape[0],
                          props, True, True)
@@ -165,6 +174,20 @@ class BezierShapeBase:
 
     # ---- Input ----
 
+    def _checked_bounds(self, source):
+        """The world bounding box ``(lo, hi)`` of ``source``, after refusing control points
+        that are not finite or beyond float32 there (a ``to_world`` that overflows), or all
+        one point, before anything is built."""
+        lo, hi = source.bounds()
+        if not (np.all(np.abs(lo) <= patches.FLOAT32_MAX)
+                and np.all(np.abs(hi) <= patches.FLOAT32_MAX)):
+            raise ValueError(f"{self._source_name}: to_world maps the control points beyond "
+                             "the float32 range or to values that are not finite")
+        if not np.any(hi > lo):
+            raise ValueError(f"{self._source_name}: all control points are one point "
+                             f"{tuple(float(x) for x in lo)}: nothing to render")
+        return lo, hi
+
     def _check_properties(self, props):
         for key in props.keys():
             value = props[key]
@@ -193,6 +216,7 @@ class BezierShapeBase:
         if "filename" in props:
             name = props["filename"]
             resolved = str(mi.file_resolver().resolve(name))
+            self._source_name = f"{self._where}: {resolved}"
             options = {"time": props["time"]} if "time" in props else {}
             if options and reader_for(resolved) != "usd":
                 raise ValueError(f"{self._where}: parameter 'time' applies to USD files only")
@@ -425,9 +449,12 @@ class BezierShapeBase:
     # ---- Mitsuba object protocol ----
 
     def to_string(self):
+        tessellation = getattr(self, "tessellation", None)    # None while loading
+        if tessellation is None:
+            return "BezierShape[loading]"
         return (f"BezierShape[patches={self.patch_count}, "
-                f"triangles={self.tessellation.faces.shape[0]}, "
-                f"max_error={self.tessellation.max_error:.3g}]")
+                f"triangles={tessellation.faces.shape[0]}, "
+                f"max_error={tessellation.max_error:.3g}]")
 
 
 def build_apart(build):
