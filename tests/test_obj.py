@@ -363,6 +363,42 @@ def test16_groups():
                             "a#2": (5, 1)}
 
 
+def test16b_bicubic_and_other_surfaces_keep_their_order():
+    """Bicubic Bezier surfaces over [0, 1]² (gathered in one step when the file ends) and
+    other surfaces between them come out in file order, in their groups, the bicubic ones
+    exactly their 16 vertices (``u`` fastest)."""
+    rng = np.random.default_rng(3)
+    nets = [rng.normal(size=(4, 4, 3)) for _ in range(3)]           # [u, v, xyz]
+    lines = ["cstype bezier", "g first"]
+    count = 0
+
+    def bicubic(net):
+        nonlocal count
+        lines.extend(f"v {float(x)!r} {float(y)!r} {float(z)!r}"
+                     for x, y, z in net.transpose(1, 0, 2).reshape(-1, 3))
+        lines.extend(["deg 3 3", "surf 0 1 0 1 " + " ".join(str(count + k + 1)
+                                                            for k in range(16)),
+                      "parm u 0 1", "parm v 0 1", "end"])
+        count += 16
+
+    bicubic(nets[0])
+    lines.extend(["v 0 0 0", "v 1 0 0", "v 0 1 0", "v 1 1 1", "deg 1 1",
+                  f"surf 0 1 0 1 {count + 1} {count + 2} {count + 3} {count + 4}",
+                  "parm u 0 1", "parm v 0 1", "end", "g second"])
+    count += 4
+    bicubic(nets[1])
+    bicubic(nets[2])
+    model = parse_obj("\n".join(lines) + "\n")
+    P = model.control_points
+    assert P.shape == (4, 4, 4, 3)
+    for k, n in ((0, 0), (2, 1), (3, 2)):
+        np.testing.assert_array_equal(P[k], nets[n])
+    # The bilinear one: its bicubic net is the bilinear map at (i / 3, j / 3).
+    i, j = np.meshgrid(np.arange(4) / 3, np.arange(4) / 3, indexing="ij")
+    np.testing.assert_allclose(P[1], np.stack([i, j, i * j], axis=-1), atol=1e-15)
+    assert model.groups == {"first": (0, 2), "second": (2, 2)}
+
+
 def test17_skipped_statements_are_counted():
     text = """mtllib scene.mtl
 call other.obj 1

@@ -330,16 +330,19 @@ def restrict_segments(segments, breakpoints, t_range=None) -> tuple[np.ndarray, 
     extra = (1,) * (B.ndim - 2)
     a, b = a.reshape((-1,) + extra), b.reshape((-1,) + extra)
     P = B[k]
-    out = np.empty_like(P)
-    for i in range(4):
-        arguments = [a] * (3 - i) + [b] * i
-        q = [P[:, m] for m in range(4)]
-        for r in range(3):                      # de Casteljau with one argument per level
-            x = arguments[r]
-            q = [(1.0 - x) * q[m] + x * q[m + 1] for m in range(len(q) - 1)]
-        out[:, i] = q[0]
-    whole = (a == 0.0) & (b == 1.0)
-    out[whole.reshape(-1)] = P[whole.reshape(-1)]   # bit for bit, signed zeros included
+    # Segments inside the range are kept bit for bit (signed zeros included); only the ones
+    # the range cuts are restricted (most files cut none, and this runs once per surface).
+    out = P.copy()
+    cut = np.flatnonzero(~((a == 0.0) & (b == 1.0)).reshape(-1))
+    if cut.size:
+        a, b, Q = a[cut], b[cut], P[cut]
+        for i in range(4):
+            arguments = [a] * (3 - i) + [b] * i
+            q = [Q[:, m] for m in range(4)]
+            for r in range(3):                      # de Casteljau, one argument per level
+                x = arguments[r]
+                q = [(1.0 - x) * q[m] + x * q[m + 1] for m in range(len(q) - 1)]
+            out[cut, i] = q[0]
     intervals = np.stack([np.maximum(T[k], t0), np.minimum(T[k + 1], t1)], axis=1)
     return out, intervals
 

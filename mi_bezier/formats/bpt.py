@@ -61,11 +61,9 @@ def parse_bpt(text: str, filename: str = "<string>") -> np.ndarray:
             if not 1 <= d <= 3:
                 raise BptError(f"{filename}:{tokens.line}: {where} has {name} degree {d}; "
                                "degrees 1 to 3 are supported")
-        points = np.empty(((du + 1) * (dv + 1), 3))
-        for n in range(points.shape[0]):
-            for c in range(3):
-                points[n, c] = tokens.real(f"coordinate {'xyz'[c]} of point {n} of {where}")
-        patches.append(elevate(points.reshape(du + 1, dv + 1, 3)))
+        values = tokens.reals(3 * (du + 1) * (dv + 1), lambda i, where=where:
+                              f"coordinate {'xyz'[i % 3]} of point {i // 3} of {where}")
+        patches.append(elevate(np.array(values).reshape(du + 1, dv + 1, 3)))
     if not tokens.exhausted():
         raise BptError(f"{filename}:{tokens.next_line()}: unexpected data after the {count} "
                        f"patches announced by the first line (is the patch count wrong?)")
@@ -122,13 +120,37 @@ class _Tokens:
             raise BptError(f"{self.filename}:{self.line}: expected {what} (an integer), "
                            f"found '{token}'") from None
 
-    def real(self, what: str) -> float:
-        token = self._next(what)
-        try:
-            value = float(number_token(token))
-        except ValueError:
-            raise BptError(f"{self.filename}:{self.line}: expected {what} (a number), "
-                           f"found '{token}'") from None
-        if not math.isfinite(value):
-            raise BptError(f"{self.filename}:{self.line}: {what} is not finite ('{token}')")
-        return value
+    def reals(self, count: int, describe) -> list:
+        """The next ``count`` numbers, finite; ``describe(i)`` names number ``i`` in messages
+        (called only for one)."""
+        chunk = self.items[self.position:self.position + count]
+        if len(chunk) == count:
+            # All at once where they are all plain finite numbers; else one by one below,
+            # which finds and names the first bad one.
+            text = [token for token, _ in chunk]
+            joined = "".join(text)
+            if "_" not in joined and joined.isascii():
+                try:
+                    values = [float(token) for token in text]
+                except ValueError:
+                    values = None
+                if values is not None and all(map(math.isfinite, values)):
+                    self.position += count
+                    self.line = chunk[-1][1]
+                    return values
+        values = []
+        for i in range(count):
+            if self.exhausted():
+                self._next(describe(i))                  # raises: the file ends early
+            token, self.line = self.items[self.position]
+            self.position += 1
+            try:
+                value = float(number_token(token))
+            except ValueError:
+                raise BptError(f"{self.filename}:{self.line}: expected {describe(i)} (a "
+                               f"number), found '{token}'") from None
+            if not math.isfinite(value):
+                raise BptError(f"{self.filename}:{self.line}: {describe(i)} is not finite "
+                               f"('{token}')")
+            values.append(value)
+        return values

@@ -175,6 +175,11 @@ class _Body:
         self.parm = {}            # 'u' / 'v' -> (values, line)
 
 
+class _IndexRun(list):
+    """The vertex indices (16 a surface, ``u`` fastest) of consecutive bicubic Bezier
+    surfaces over ``[0, 1]²``, gathered into patches in one step when the file ends."""
+
+
 class _Reader:
     """The state of an OBJ file being read: vertices, free-form attributes, open body."""
 
@@ -256,8 +261,13 @@ class _Reader:
             raise ObjError(f"{self.filename}: no free-form surfaces (surf) in "
                            f"{self.filename}")
         groups = {key: (first, count) for key, (first, count) in self.groups.items()}
-        return PatchModel(np.concatenate(self.patches), self.filename, dict(self.skipped),
-                          groups)
+        if any(isinstance(part, _IndexRun) for part in self.patches):
+            V = np.array(self.vertices, dtype=np.float64)[:, :3]
+            # [patch, v, u] points -> [patch, u, v], as build() arranges a surface's grid.
+            self.patches = [V[np.array(part)].reshape(-1, 4, 4, 3).transpose(0, 2, 1, 3)
+                            if isinstance(part, _IndexRun) else part for part in self.patches]
+        return PatchModel(np.ascontiguousarray(np.concatenate(self.patches)), self.filename,
+                          dict(self.skipped), groups)
 
     # ---- State-setting statements ----
 
@@ -338,6 +348,13 @@ class _Reader:
                 if not 1 <= d <= 3:
                     raise self.error(line, f"the surface has {direction} degree {d} (deg on "
                                            f"line {deg_line}); degrees 1 to 3 are supported")
+        if not rational and kind == "bezier" and degrees == (3, 3) and \
+                len(body.indices) == 16 and body.args == [0.0, 1.0, 0.0, 1.0] and \
+                all(body.parm.get(d, ([],))[0] == [0.0, 1.0] for d in "uv"):
+            # A bicubic patch as it is (what the general conversion below returns for it,
+            # bit for bit), gathered with its neighbours at the end: most files are these.
+            self.add_patches(None, body.indices)
+            return
         points = np.array([self.vertices[k] for k in body.indices], dtype=np.float64)
         if rational and np.any(points[:, 3] != 1.0):
             k = int(np.flatnonzero(points[:, 3] != 1.0)[0])
@@ -424,7 +441,10 @@ class _Reader:
             raise self.error(body.line, f"{direction} direction of the surf (parm "
                                         f"{direction} on line {parm_line}): {e}") from None
 
-    def add_patches(self, P):
+    def add_patches(self, P, indices=None):
+        """Append the patches ``P``, or with ``P = None`` the one bicubic patch of the 16
+        vertex ``indices`` (see :class:`_IndexRun`), to the model and its groups."""
+        count = 1 if P is None else len(P)
         first = self.patch_count
         names = list(self.group_names)
         if self.object_name is not None and self.object_name not in names:
@@ -432,16 +452,21 @@ class _Reader:
         for name in names:
             key = self.current_key.get(name)
             if key is not None and sum(self.groups[key]) == first:
-                self.groups[key][1] += len(P)
+                self.groups[key][1] += count
                 continue
             key, k = name, 1
             while key in self.groups:
                 k += 1
                 key = f"{name}#{k}"
             self.current_key[name] = key
-            self.groups[key] = [first, len(P)]
-        self.patches.append(P)
-        self.patch_count += len(P)
+            self.groups[key] = [first, count]
+        if P is not None:
+            self.patches.append(P)
+        elif self.patches and isinstance(self.patches[-1], _IndexRun):
+            self.patches[-1].extend(indices)
+        else:
+            self.patches.append(_IndexRun(indices))
+        self.patch_count += count
 
     # ---- Numbers ----
 
