@@ -310,9 +310,10 @@ def trace(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats=None):
         invalid lanes have ``u = v = 0`` and patch 0.
     """
     T = B.types
-    if _ray_count(o, d, maxt, active) == 0:
+    inputs = _broadcast(T, o, d, maxt, active)
+    if inputs is None:
         return _no_rays(T, stats)
-    o, d, maxt, active = _broadcast(T, o, d, maxt, active)
+    o, d, maxt, active = inputs
 
     # The length of ``d`` from ``d`` scaled by its largest component: its squares would
     # underflow for directions below ~1e-19 (and overflow above ~1e19).
@@ -363,9 +364,10 @@ def trace_evaluated(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats
     # an ``active`` of True) and arrays mapped from numpy (whose alignment changes the
     # kernel's loads) made Dr.Jit record again for many calls.
     T = B.types
-    if _ray_count(o, d, maxt, active) == 0:
+    inputs = _broadcast(T, o, d, maxt, active)
+    if inputs is None:
         return _no_rays(T, stats)
-    o, d, maxt, active = _broadcast(T, o, d, maxt, active)
+    o, d, maxt, active = inputs
     width = dr.width(active)
     # Rays in random order are sorted so that a SIMD packet holds similar rays.
     order = coherent_order(T, o, d, active) if reorder else None
@@ -387,18 +389,13 @@ def trace_evaluated(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats
 
 
 def _broadcast(T, o, d, maxt, active):
-    """The query's inputs at the rays' common width (literals and width-1 arrays widened)."""
-    width = _ray_count(o, d, maxt, active)
+    """The query's inputs at the rays' common width (literals and width-1 arrays widened),
+    or ``None`` where an input is empty (Dr.Jit widens to any width but 0)."""
+    if 0 in [dr.width(x) for x in (o, d, maxt, active)]:
+        return None
+    width = dr.width((o, d, maxt, active))             # raises on ragged inputs
     o, d = dr.zeros(T.Array3f, width) + o, dr.zeros(T.Array3f, width) + d
     return o, d, dr.zeros(T.Float, width) + maxt, active | dr.zeros(T.Bool, width)
-
-
-def _ray_count(o, d, maxt, active):
-    """The rays' common width: 0 where an input is empty (Dr.Jit widens width-1 arrays and
-    literals, but not to 0)."""
-    if 0 in [dr.width(x) for x in (o, d, maxt, active)]:
-        return 0
-    return dr.width((o, d, maxt, active))             # raises on ragged inputs
 
 
 def _no_rays(T, stats):

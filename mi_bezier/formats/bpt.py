@@ -128,16 +128,15 @@ class _Tokens:
             # All at once where they are all plain finite numbers; else one by one below,
             # which finds and names the first bad one.
             text = [token for token, _ in chunk]
-            joined = "".join(text)
-            if "_" not in joined and joined.isascii():
-                try:
-                    values = [float(token) for token in text]
-                except ValueError:
-                    values = None
-                if values is not None and all(map(math.isfinite, values)):
-                    self.position += count
-                    self.line = chunk[-1][1]
-                    return values
+            try:
+                number_token("".join(text))              # the rule for every token at once
+                values = [float(token) for token in text]
+            except ValueError:
+                values = None
+            if values is not None and all(map(math.isfinite, values)):
+                self.position += count
+                self.line = chunk[-1][1]
+                return values
         values = []
         for i in range(count):
             if self.exhausted():
