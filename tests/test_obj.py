@@ -478,7 +478,7 @@ BAD = [
      "'v' inside the body of the surf on line 7: is its 'end' missing"),
     ("missing_end_curv", HEAD + "curv 0 1 1 2\nsurf 0 1 0 1 1 2 3 4\nend\n", 8,
      "'surf' inside the body of the curv on line 7"),
-    ("no_surface", "v 0 0 0\nf 1 1 1\n", None, "no free-form surfaces \\(surf\\) in"),
+    ("no_surface", "v 0 0 0\nf 1 1 1\n", None, "no free-form surfaces \\(surf\\) in the file$"),
     ("empty", "", None, "no free-form surfaces"),
     ("cstype_unknown", "cstype nurbs\n", 1, "cstype must be"),
     ("cstype_empty", "cstype\n", 1, "cstype must be"),
@@ -523,6 +523,7 @@ def test18_errors_name_file_and_line(name, text, line, words):
     message = str(info.value)
     prefix = f"{filename}:{line}: " if line is not None else f"{filename}: "
     assert message.startswith(prefix), message
+    assert message.count(filename) == 1, message
     assert re.search(words, message), message
     assert isinstance(info.value, PatchFileError)
 

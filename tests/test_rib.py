@@ -9,6 +9,8 @@ reader's patches are evaluated with the Bernstein form written in this file.
 """
 
 import gzip
+import time
+import tracemalloc
 import math
 from math import comb
 
@@ -716,9 +718,9 @@ ERRORS = [
     ("object_includes_itself", ["ObjectBegin 1", "ObjectInstance 1", "ObjectEnd",
                                 "ObjectInstance 1"], 2, "includes itself"),
     ("no_patches", ["WorldBegin", "Sphere 1 -1 1 360", "WorldEnd"], 3,
-     "no patches in bad.rib (skipped: Sphere 1)"),
-    ("empty", [], 1, "no patches in bad.rib"),
-    ("only_comments", ["# nothing", "##RenderMan RIB"], 1, "no patches in bad.rib"),
+     "no patches in the file (skipped: Sphere 1)"),
+    ("empty", [], 1, "no patches in the file"),
+    ("only_comments", ["# nothing", "##RenderMan RIB"], 1, "no patches in the file"),
     ("nupatch_order", [NU_GOOD.replace("NuPatch 2 2", "NuPatch 2 5")], 1, "uorder 5"),
     ("nupatch_order_low", [NU_GOOD.replace("0 1 2 2", "0 1 2 1")], 1, "vorder 1"),
     ("nupatch_knot_count", [NU_GOOD.replace("[0 0 1 1] 0 1 2", "[0 1 1] 0 1 2")], 1,
@@ -764,6 +766,7 @@ def test33_errors_name_file_and_line(name, lines, line, words):
         parse_rib("\n".join(lines) + "\n", "bad.rib")
     message = str(error.value)
     assert message.startswith(f"bad.rib:{line}: "), message
+    assert message.count("bad.rib") == 1, message
     assert words in message, message
 
 
@@ -795,3 +798,168 @@ def test34_consecutive_patches_keep_their_own_state():
     np.testing.assert_allclose(P[7][::-1][[0, 3, 0, 3], [0, 0, 3, 3]],
                                [[0, 0, 1], [1, 0, 1], [0, 1, 1], [1, 1, 1]], atol=ATOL)
     np.testing.assert_allclose(surface(P[8], 1 - a, b), catmull_rom(H) + [0, 0, 1], atol=ATOL)
+
+
+# ---- Limits: instancing, nesting, strings and numbers in bounded time and memory ----
+
+#: One flat bicubic patch.
+FLAT = 'Patch "bicubic" "P" [' + " ".join(f"{i} {j} 0" for j in range(4) for i in range(4)) + "]"
+
+
+def bounded(read):
+    """``(exception, seconds, peak MB traced)`` of ``read()``, which must raise."""
+    tracemalloc.start()
+    start = time.perf_counter()
+    try:
+        with pytest.raises(PatchFileError) as error:
+            read()
+    finally:
+        seconds = time.perf_counter() - start
+        peak = tracemalloc.get_traced_memory()[1] / 2**20
+        tracemalloc.stop()
+    return error.value, seconds, peak
+
+
+def test35_instancing_is_bounded_before_it_runs(tmp_path):
+    # 29 lines that double a one-patch object 24 times: 2^24 patches.
+    lines = ["##RenderMan RIB", "WorldBegin", f"ObjectBegin 0 {FLAT} ObjectEnd"]
+    lines += [f"ObjectBegin {k} ObjectInstance {k - 1} Translate 1 0 0 ObjectInstance {k - 1} "
+              "ObjectEnd" for k in range(1, 25)]
+    lines += ["ObjectInstance 24", "WorldEnd"]
+    path = tmp_path / "doubling.rib"
+    path.write_text("\n".join(lines) + "\n")
+    assert len(lines) == 29
+    error, seconds, peak = bounded(lambda: load_rib(path))
+    assert str(error).startswith(f"{path}:28: ObjectInstance 24 makes up to 16,777,216 "
+                                 "patches, more than the limit of 4,000,000"), error
+    assert "MAX_PATCHES" in str(error) and "max_patches" in str(error)
+    assert seconds < 1 and peak < 20, (seconds, peak)
+    # Fan-out 10 over 9 levels: under 2 KB asking for 10^9 patches, through an archive.
+    lines = ["WorldBegin", f"ObjectBegin 0 {FLAT} ObjectEnd"]
+    lines += [f"ObjectBegin {k} " + f"ObjectInstance {k - 1} " * 10 + "ObjectEnd"
+              for k in range(1, 10)]
+    lines += ['ArchiveBegin "all"', "  ObjectInstance 9", "ArchiveEnd",
+              'ReadArchive "all"', "WorldEnd"]
+    path.write_text("\n".join(lines) + "\n")
+    assert path.stat().st_size < 2048
+    error, seconds, peak = bounded(lambda: load_patches(path))
+    assert str(error).startswith(f"{path}:{len(lines) - 1}: ReadArchive 'all' makes up to "
+                                 "1,000,000,000 patches"), error
+    assert seconds < 1 and peak < 20, (seconds, peak)
+
+
+def test36_the_patch_limit_is_a_reader_option(tmp_path, monkeypatch):
+    from mi_bezier.formats import rib
+    two = ["ObjectBegin 1", SQUARE, "Translate 0 0 1", SQUARE, "ObjectEnd"]
+    lines = two + ["ObjectInstance 1", "Translate 5 0 0", "ObjectInstance 1",
+                   "Translate 5 0 0", "ObjectInstance 1"]
+    text = "\n".join(lines) + "\n"
+    P = parse_rib(text, "t.rib", max_patches=6).control_points
+    np.testing.assert_allclose(P[:, 0, 0], [[0, 0, 0], [0, 0, 1], [5, 0, 0], [5, 0, 1],
+                                            [10, 0, 0], [10, 0, 1]], atol=ATOL)
+    with pytest.raises(RibError, match=r"^t\.rib:10: ObjectInstance 1 makes up to 2 patches "
+                                       r"after the 4 before it, more than the limit of 5"):
+        parse_rib(text, "t.rib", max_patches=5)
+    path = tmp_path / "three.rib"
+    path.write_text(text)
+    with pytest.raises(RibError, match="limit of 5"):
+        load_patches(path, max_patches=5)
+    monkeypatch.setattr(rib, "MAX_PATCHES", 5)
+    with pytest.raises(RibError, match="limit of 5"):
+        load_rib(path)
+    assert load_rib(path, max_patches=6).patch_count == 6
+    # Geometry outside instances counts too: a mesh of 2 x 2 bilinear patches.
+    with pytest.raises(RibError, match=r"^t\.rib:1: PatchMesh: more than 3 patches"):
+        parse_rib(mesh(grid(3, 3), kind="bilinear"), "t.rib", max_patches=3)
+    for bad in (0, 2.5, True, "7"):
+        with pytest.raises(ValueError, match="max_patches must be a positive integer"):
+            parse_rib(text, "t.rib", max_patches=bad)
+
+
+def test37_instances_of_empty_objects_are_bounded():
+    # No patch inside, 2^24 instances: refused before they run.
+    lines = ["ObjectBegin 0 AttributeBegin AttributeEnd ObjectEnd"]
+    lines += [f"ObjectBegin {k} ObjectInstance {k - 1} ObjectInstance {k - 1} ObjectEnd"
+              for k in range(1, 25)]
+    lines += [SQUARE, "ObjectInstance 24"]
+    error, seconds, peak = bounded(lambda: parse(*lines))
+    assert str(error).startswith("test.rib:27: ObjectInstance 24 runs more than 4,000,000 "
+                                 "instances"), error
+    assert seconds < 1 and peak < 20, (seconds, peak)
+
+
+def test38_nesting_is_bounded():
+    def chain(depth):
+        lines = [f"ObjectBegin 0 {SQUARE} ObjectEnd"]
+        lines += [f"ObjectBegin {k} ObjectInstance {k - 1} ObjectEnd"
+                  for k in range(1, depth + 1)]
+        return parse(*lines, f"ObjectInstance {depth}")
+
+    assert chain(63).patch_count == 1                    # 64 instances, one inside the other
+    for depth in (64, 1000):                             # 1000 overflowed Python's stack
+        with pytest.raises(RibError, match=rf"^test\.rib:{depth + 2}: ObjectInstance {depth}: "
+                                           r"objects and archives are instanced inside each "
+                                           r"other more than 64 deep"):
+            chain(depth)
+
+
+def test39_the_bound_follows_definitions_made_by_instances():
+    # "outer" redefines "leaf" (one patch before) as a mesh of 3 x 3 bilinear patches and
+    # instances it: the bound sees the mesh, before anything runs.
+    lines = ["ObjectBegin \"leaf\"", SQUARE, "ObjectEnd",
+             'ObjectBegin "outer"', '  ObjectBegin "leaf"',
+             "  " + mesh(grid(4, 4), kind="bilinear"),
+             "  ObjectEnd", '  ObjectInstance "leaf"', '  ObjectInstance "leaf"', "ObjectEnd",
+             'ObjectInstance "outer"']
+    assert parse(*lines).patch_count == 18
+    text = "\n".join(lines) + "\n"
+    with pytest.raises(RibError, match=r"^t\.rib:11: ObjectInstance 'outer' makes up to 18 "
+                                       r"patches, more than the limit of 17"):
+        parse_rib(text, "t.rib", max_patches=17)
+    # After it ran, "leaf" is the mesh at the top level too.
+    assert parse_rib(text + 'ObjectInstance "leaf"\n', "t.rib", max_patches=27).patch_count == 27
+
+
+def test40_instances_convert_their_patches_under_their_own_basis():
+    G = grid(4, 4, seed=21)
+    M = grid(7, 4, seed=22)
+    P = parse("ObjectBegin 1", bicubic(G), mesh(M), "ObjectEnd",
+              "ObjectInstance 1", 'Basis "b-spline" 1 "b-spline" 1', "ObjectInstance 1",
+              'Basis "bezier" 3 "bezier" 3', "Translate 0 0 1", "ObjectInstance 1").control_points
+    assert P.shape == (3 + 5 + 3, 4, 4, 3)
+    a, b = samples()
+    knots = np.arange(8.0)
+    assert np.array_equal(P[0], G) and np.array_equal(P[8], G + [0, 0, 1])
+    np.testing.assert_array_equal(P[1:3], [M[0:4], M[3:7]])
+    np.testing.assert_array_equal(P[9:11], [M[0:4] + [0, 0, 1], M[3:7] + [0, 0, 1]])
+    np.testing.assert_allclose(surface(P[3], a, b), bspline_surface(G, knots, 3, knots, 3,
+                                                                    3 + a, 3 + b), atol=ATOL)
+    for k in range(4):                                   # the 7 x 4 mesh: 4 x 1 segments
+        expected = bspline_surface(M, np.arange(11.0), 3, knots, 3, 3 + k + a, 3 + b)
+        np.testing.assert_allclose(surface(P[4 + k], a, b), expected, atol=ATOL)
+
+
+def test41_an_unterminated_string_costs_bounded_memory(tmp_path):
+    # A stray quote, then 4 MB without another: the error names the line of the quote.
+    numbers_only = " ".join(["0.125 2.5 -3.75"] * 16) + "\n"
+    path = tmp_path / "stray.rib"
+    path.write_text('WorldBegin\nAttribute "identifier" "name" "oops\n'
+                    + numbers_only * (4 * 2**20 // len(numbers_only)) + "WorldEnd\n")
+    error, seconds, peak = bounded(lambda: load_rib(path))
+    assert str(error) == f"{path}:2: unterminated string (no closing '\"')"
+    size = path.stat().st_size / 2**20
+    assert seconds < 1 and peak < 2 * size + 16, (seconds, peak, size)
+    # A quote after an even run of backslashes closes the string; after an odd one it does not.
+    assert parse('Attribute "user" "string s" "ends in a backslash \\\\"', SQUARE).patch_count == 1
+    with pytest.raises(RibError, match=r"^test\.rib:2: unterminated string"):
+        parse(SQUARE, 'Attribute "user" "string s" "an escaped quote \\"')
+
+
+def test42_integers_beyond_int64():
+    huge = "9" * 5000                                    # Python refuses int() of this
+    with pytest.raises(RibError, match=r"^test\.rib:1: PatchMesh: nu must be an integer, got "
+                                       r"inf"):
+        parse(f'PatchMesh "bilinear" {huge} "nonperiodic" 2 "nonperiodic" "P" [0 0 0]')
+    name = "123456789012345678901234567890"
+    assert parse(f"ObjectBegin {name}", SQUARE, "ObjectEnd",
+                 f"ObjectInstance {name}").patch_count == 1

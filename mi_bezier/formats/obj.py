@@ -258,8 +258,7 @@ class _Reader:
                                              f"{self.body.line} has no 'end' (the file ends "
                                              "first)")
         if not self.patches:
-            raise ObjError(f"{self.filename}: no free-form surfaces (surf) in "
-                           f"{self.filename}")
+            raise ObjError(f"{self.filename}: no free-form surfaces (surf) in the file")
         groups = {key: (first, count) for key, (first, count) in self.groups.items()}
         if any(isinstance(part, _IndexRun) for part in self.patches):
             V = np.array(self.vertices, dtype=np.float64)[:, :3]

@@ -45,6 +45,12 @@ consumed) and counted in :attr:`PatchModel.skipped`. ASCII RIB only, plain or gz
  * - ``ArchiveBegin name`` ... ``ArchiveEnd``, ``ReadArchive name``
    - An inline archive is recorded and run where ``ReadArchive`` names it; a ``ReadArchive``
      of a file is skipped (files are not followed).
+ * - Limits
+   - Instances inside objects and archives multiply: a few lines can ask for billions of
+     patches. Before an instance runs, the patches and instances it makes are bounded from
+     its recorded requests, and a file that would make more than :data:`MAX_PATCHES` patches
+     (or run more than that many instances), or that nests instances more than
+     :data:`MAX_NESTING` deep, is refused with an error naming the line of the instance.
  * - ``MotionBegin [times]`` ... ``MotionEnd``
    - The first (shutter-open) sample is used; the other samples are skipped and counted.
  * - ``Orientation "lh"|"rh"|"inside"|"outside"``, ``ReverseOrientation``
@@ -87,11 +93,27 @@ class RibError(PatchFileError):
     """A RIB file that cannot be read; the message names the file and the line."""
 
 
-def load_rib(filename) -> PatchModel:
+#: The most patches a file may make, instances included, and the most instances
+#: (``ObjectInstance``, ``ReadArchive`` of an inline archive) it may run: four times the
+#: million-patch terrain of the scaling benchmark, 1.5 GB of float64 control points. Raise it
+#: for one file with ``load_rib(filename, max_patches=...)`` (also through
+#: :func:`~mi_bezier.formats.load_patches`), or for the process by assigning this constant.
+MAX_PATCHES = 4_000_000
+
+#: The deepest nesting of instances inside recorded objects and archives.
+MAX_NESTING = 64
+
+_RAISE_LIMIT = ("; raise it with load_rib(..., max_patches=N) or "
+                "mi_bezier.formats.rib.MAX_PATCHES")
+
+
+def load_rib(filename, max_patches: int | None = None) -> PatchModel:
     """Read a RIB file (``.rib`` or gzip-compressed ``.rib.gz``) into bicubic Bezier patches.
 
     Args:
         filename: path of the file. Gzip compression is recognised by the file's first bytes.
+        max_patches: the most patches (and instances) the file may make; ``None`` means
+            :data:`MAX_PATCHES`.
 
     Returns:
         A :class:`PatchModel` with ``control_points`` ``(N, 4, 4, 3)`` in world space,
@@ -99,7 +121,8 @@ def load_rib(filename) -> PatchModel:
 
     Raises:
         RibError: for an unreadable, binary or malformed file, unsupported geometry
-            (rational patches, orders above 4), or a file without patches.
+            (rational patches, orders above 4), a file without patches, or one beyond
+            ``max_patches`` or :data:`MAX_NESTING`.
     """
     filename = os.fspath(filename)
     data = read_file(filename, RibError, binary=True)
@@ -109,23 +132,29 @@ def load_rib(filename) -> PatchModel:
         except (OSError, EOFError, zlib.error) as e:
             raise RibError(f"{filename}: not a valid gzip file ({e})") from None
     # Latin-1 maps every byte to one character, so the binary check sees the bytes themselves.
-    return parse_rib(data.decode("latin-1"), filename)
+    return parse_rib(data.decode("latin-1"), filename, max_patches)
 
 
-def parse_rib(text: str, filename: str = "<string>") -> PatchModel:
+def parse_rib(text: str, filename: str = "<string>",
+              max_patches: int | None = None) -> PatchModel:
     """Parse the text of a RIB file; see :func:`load_rib`.
 
     Args:
         text: the file's contents.
         filename: the name to use in messages and as the model's ``source``.
+        max_patches: as for :func:`load_rib`.
     """
+    limit = MAX_PATCHES if max_patches is None else max_patches
+    if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
+        raise ValueError(f"{filename}: max_patches must be a positive integer, got "
+                         f"{limit!r}")
     requests = _requests(text, filename)
-    reader = _Reader(requests, filename)
+    reader = _Reader(requests, filename, limit)
     reader.run()
     if not reader.patches:
         skipped = ", ".join(f"{name} {count}" for name, count in reader.skipped.items())
         last_line = requests[-1].line if requests else 1
-        raise RibError(f"{filename}:{last_line}: no patches in {filename}"
+        raise RibError(f"{filename}:{last_line}: no patches in the file"
                        + (f" (skipped: {skipped})" if skipped else ""))
     return PatchModel(np.concatenate(reader.patches), filename, dict(reader.skipped))
 
@@ -189,7 +218,6 @@ _LEX = re.compile(r"""
     (?P<space>[ \t\r\f\v]+)
   | (?P<newline>\n)
   | (?P<comment>\#[^\n]*)
-  | (?P<string>"(?:[^"\\]|\\.)*")
   | (?P<number>[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)(?![\w.])
   | (?P<word>[A-Za-z_]\w*)
   | (?P<open>\[)
@@ -214,7 +242,29 @@ def _unescape(body: str) -> str:
 
 
 def _number(text: str):
-    return int(text) if text.lstrip("+-").isdigit() else float(text)
+    # Integers beyond int64 are read as floats: Python refuses to convert integer strings of
+    # over 4300 digits, and numpy arrays of numbers hold float64 anyway.
+    digits = text.lstrip("+-")
+    return int(text) if digits.isdigit() and len(digits) <= 18 else float(text)
+
+
+def _string_end(text: str, start: int) -> int:
+    """The index just past the closing quote of the string whose opening quote is at
+    ``text[start]``, or -1 when the text ends first. A quote preceded by an odd number of
+    backslashes is escaped. A scan rather than a regular expression: Python's ``re`` keeps
+    backtracking state for every character a repeated group matches, so an unterminated
+    quote would cost memory in proportion to the rest of the file."""
+    pos = start + 1
+    while True:
+        quote = text.find('"', pos)
+        if quote < 0:
+            return -1
+        backslash = quote
+        while backslash > pos and text[backslash - 1] == "\\":
+            backslash -= 1
+        if (quote - backslash) % 2 == 0:
+            return quote + 1
+        pos = quote + 1
 
 
 def _requests(text: str, filename: str):
@@ -239,18 +289,22 @@ def _requests(text: str, filename: str):
                     line += m.group(1).count("\n")
                     pos = m.end()
                     continue
-        m = _LEX.match(text, pos)
-        kind = m.lastgroup
-        token = m.group(kind)
-        pos = m.end()
+        if text[pos] == '"':
+            close = _string_end(text, pos)
+            if close < 0:
+                raise RibError(f"{filename}:{line}: unterminated string (no closing '\"')")
+            kind, token, pos = "string", text[pos:close], close
+        else:
+            m = _LEX.match(text, pos)
+            kind = m.lastgroup
+            token = m.group(kind)
+            pos = m.end()
         if kind == "space" or kind == "comment":
             continue
         if kind == "newline":
             line += 1
             continue
         if kind == "other":
-            if token == '"':
-                raise RibError(f"{filename}:{line}: unterminated string (no closing '\"')")
             if ord(token) >= 0x80 or ord(token) < 0x20:
                 raise RibError(f"{filename}:{line}: binary (encoded) RIB is not supported "
                                f"(byte 0x{ord(token):02x}); convert the file to ASCII RIB")
@@ -337,9 +391,10 @@ _DEFINITIONS = {"ObjectBegin": "ObjectEnd", "ArchiveBegin": "ArchiveEnd"}
 class _Reader:
     """Runs the requests of one file against the graphics state and collects patches."""
 
-    def __init__(self, requests, filename):
+    def __init__(self, requests, filename, max_patches=MAX_PATCHES):
         self.filename = filename
         self.requests = requests
+        self.max_patches = max_patches
         has_world = any(r.name == "WorldBegin" for r in requests)
         self.attributes = _Attributes(_IDENTITY)
         self.in_world = not has_world      # an archive is geometry in world space throughout
@@ -352,6 +407,11 @@ class _Reader:
         self.running = []                  # names of objects / archives being run (recursion)
         self.motion = None                 # [line, first sample taken] inside a motion block
         self.recorded = 0                  # > 0 while running recorded requests
+        self.definitions = {}              # (id(requests), i) -> (requests, end, body)
+        self.summaries = {}                # id(body) -> (body, what it makes; see summary)
+        self.converted = {}                # geometry of recorded requests (object_space)
+        self.instances = 0                 # instances run so far
+        self.patch_count = 0               # patches kept so far
         self.patches = []
         self.pending = None                # a _Pending batch of Patch requests
         self.placed = None                 # (ctm, mismatch, placement) of the last geometry
@@ -377,12 +437,24 @@ class _Reader:
         while i < len(requests):
             r = requests[i]
             if r.name in _DEFINITIONS:
-                j = self.definition_end(requests, i)
-                self.define(r, requests[i + 1:j])
+                j, body = self.definition(requests, i)
+                self.define(r, body)
                 i = j + 1
                 continue
             self.dispatch(r)
             i += 1
+
+    def definition(self, requests, i):
+        """``(index of the end request, recorded body)`` of the definition at ``requests[i]``.
+        The same list each time the enclosing requests run, so that :class:`_Expansion`
+        recognises a definition it has already seen."""
+        key = (id(requests), i)
+        found = self.definitions.get(key)
+        if found is None:
+            j = self.definition_end(requests, i)
+            # ``requests`` is kept with its entry so that its id is not reused.
+            found = self.definitions[key] = (requests, j, requests[i + 1:j])
+        return found[1], found[2]
 
     def definition_end(self, requests, i) -> int:
         begin = requests[i].name
@@ -563,6 +635,7 @@ class _Reader:
         name = self.handle(r)
         if name not in self.objects:
             raise self.error(r.line, f"ObjectInstance of the undefined object {name!r}")
+        self.check_expansion(r, ("object", name))
         self.push("ObjectInstance", r.line)
         self.run_recorded(r, ("object", name), self.objects[name])
         block = self.stack[-1]
@@ -578,11 +651,74 @@ class _Reader:
         if name not in self.archives:
             self.skip(r)  # an archive file: not followed
             return
+        self.check_expansion(r, ("archive", name))
         self.run_recorded(r, ("archive", name), self.archives[name])
+
+    def check_expansion(self, r, key):
+        """Refuse an instance outside recorded requests whose expansion would pass the
+        limits, before it runs (instances run inside it were bounded with it)."""
+        if self.recorded:
+            return
+        limit = self.max_patches
+        try:
+            patches, instances = _Expansion(self).count(key)
+        except _Expansion.Nesting:
+            raise self.error(r.line, f"{r.name} {key[1]!r}: objects and archives are "
+                                     f"instanced inside each other more than {MAX_NESTING} "
+                                     "deep (mi_bezier.formats.rib.MAX_NESTING)") from None
+        except _Expansion.Instances:
+            instances = limit + 1
+            patches = 0
+        if self.patch_count + patches > limit:
+            before = f" after the {self.patch_count:,} before it" if self.patch_count else ""
+            raise self.error(r.line, f"{r.name} {key[1]!r} makes up to {patches:,} patches"
+                                     f"{before}, more than the limit of {limit:,}"
+                                     f"{_RAISE_LIMIT}")
+        if self.instances + instances > limit:
+            raise self.error(r.line, f"{r.name} {key[1]!r} runs more than {limit:,} "
+                                     f"instances (the limit){_RAISE_LIMIT}")
+
+    def summary(self, body):
+        """What recorded requests make, in order, as :class:`_Expansion` reads it: ``int``
+        (a bound on the patches of a geometry request), ``(kind, name, body)`` (a
+        definition) and ``(kind, name)`` (an instance)."""
+        found = self.summaries.get(id(body))
+        if found is not None:
+            return found[1]
+        events, i = [], 0
+        while i < len(body):
+            r = body[i]
+            if r.name in _DEFINITIONS:
+                try:
+                    j, sub = self.definition(body, i)
+                except RibError:
+                    break                  # running the body stops here with this error
+                if r.args and r.args[0].kind in (_NUMBER, _STRING):
+                    kind = "object" if r.name == "ObjectBegin" else "archive"
+                    events.append((kind, r.args[0].value, sub))
+                i = j + 1
+                continue
+            if r.name in ("ObjectInstance", "ReadArchive") and r.args and \
+                    r.args[0].kind in (_NUMBER, _STRING):
+                kind = "object" if r.name == "ObjectInstance" else "archive"
+                events.append((kind, r.args[0].value))
+            elif r.name in _PATCH_BOUNDS:
+                events.append(_PATCH_BOUNDS[r.name](r.args))
+            i += 1
+        self.summaries[id(body)] = (body, events)
+        return events
 
     def run_recorded(self, r, key, body):
         if key in self.running:
             raise self.error(r.line, f"{key[0]} {key[1]!r} includes itself")
+        # The bounds of check_expansion, enforced as the requests run.
+        self.instances += 1
+        if self.instances > self.max_patches:
+            raise self.error(r.line, f"more than {self.max_patches:,} instances (the limit)"
+                                     f"{_RAISE_LIMIT}")
+        if len(self.running) >= MAX_NESTING:
+            raise self.error(r.line, f"instances nested more than {MAX_NESTING} deep "
+                                     "(mi_bezier.formats.rib.MAX_NESTING)")
         motion, self.motion = self.motion, None
         self.running.append(key)
         self.recorded += 1
@@ -764,6 +900,7 @@ class _Reader:
             self.pending = _Pending(heights, u_basis, v_basis, ctm, flip)
         self.pending.grids.append(points.reshape(n, n, 3).transpose(1, 0, 2))  # u fastest
         self.pending.lines.append(r.line)
+        self.pending.requests.append(id(r))
 
     def flush(self):
         """Convert the pending single patches: side by side along ``u`` with a step equal to
@@ -772,14 +909,32 @@ class _Reader:
         if pending is None:
             return
         u_basis = pending.u_basis
-        side_by_side = Basis(u_basis.name, u_basis.matrix, u_basis.order)
-        try:
-            P = patch_mesh(np.concatenate(pending.grids), side_by_side, pending.v_basis)
-        except ValueError as e:
-            raise self.error(pending.lines[0], f"Patch: {e}") from None
-        if pending.heights:
-            _parametric_xy(P, 1, 1)
+
+        def convert():
+            side_by_side = Basis(u_basis.name, u_basis.matrix, u_basis.order)
+            try:
+                P = patch_mesh(np.concatenate(pending.grids), side_by_side, pending.v_basis)
+            except ValueError as e:
+                raise self.error(pending.lines[0], f"Patch: {e}") from None
+            if pending.heights:
+                _parametric_xy(P, 1, 1)
+            return P
+
+        key = (tuple(pending.requests), pending.heights, _basis_key(u_basis),
+               _basis_key(pending.v_basis))
+        P = self.object_space(key, convert)
         self.keep(P, pending.ctm, pending.flip, pending.lines, "Patch")
+
+    def object_space(self, key, convert):
+        """``convert()``: a geometry request's patches in object space. Recorded requests
+        run at every instance, with the same result for the same request and basis (the
+        transform and orientation apply afterwards, in :meth:`keep`): converted once."""
+        if not self.recorded:
+            return convert()
+        P = self.converted.get(key)
+        if P is None:
+            P = self.converted[key] = convert()
+        return P
 
     def request_patch_mesh(self, r):
         (kind, nu, u_wrap, nv, v_wrap), params = self.positional(
@@ -807,18 +962,25 @@ class _Reader:
             u_basis = v_basis = LINEAR
         else:
             u_basis, v_basis = self.attributes.u_basis, self.attributes.v_basis
-        name = "a patch" if r.name == "Patch" else f"a {nu}x{nv} patch mesh"
-        heights, points = self.positions(r, params, nu * nv, f"{name} ({kind})", heights=True)
-        if heights and (u_wrap or v_wrap):
-            raise self.error(r.line, f"{r.name}: height fields (\"Pz\") cannot be periodic")
-        grid = points.reshape(nv, nu, 3).transpose(1, 0, 2)   # RenderMan: u varies fastest
-        try:
-            P = patch_mesh(grid, u_basis, v_basis, u_wrap, v_wrap)
-        except ValueError as e:
-            raise self.error(r.line, f"{r.name} {kind!r}: {e}") from None
-        if heights:
-            _parametric_xy(P, (nu - u_basis.order) // u_basis.step + 1,
-                           (nv - v_basis.order) // v_basis.step + 1)
+
+        def convert():
+            name = "a patch" if r.name == "Patch" else f"a {nu}x{nv} patch mesh"
+            heights, points = self.positions(r, params, nu * nv, f"{name} ({kind})",
+                                             heights=True)
+            if heights and (u_wrap or v_wrap):
+                raise self.error(r.line, f"{r.name}: height fields (\"Pz\") cannot be "
+                                         "periodic")
+            grid = points.reshape(nv, nu, 3).transpose(1, 0, 2)   # RenderMan: u fastest
+            try:
+                P = patch_mesh(grid, u_basis, v_basis, u_wrap, v_wrap)
+            except ValueError as e:
+                raise self.error(r.line, f"{r.name} {kind!r}: {e}") from None
+            if heights:
+                _parametric_xy(P, (nu - u_basis.order) // u_basis.step + 1,
+                               (nv - v_basis.order) // v_basis.step + 1)
+            return P
+
+        P = self.object_space((id(r), _basis_key(u_basis), _basis_key(v_basis)), convert)
         self.keep(P, *self.placement(r), [r.line] * len(P), r.name)
 
     def request_nu_patch(self, r):
@@ -901,7 +1063,114 @@ class _Reader:
         if not finite.all():
             line = lines[int(np.flatnonzero(~finite)[0])]
             raise self.error(line, f"{name}: control points are not finite")
+        self.patch_count += len(P)
+        if self.patch_count > self.max_patches:
+            raise self.error(lines[-1], f"{name}: more than {self.max_patches:,} patches "
+                                        f"(the limit){_RAISE_LIMIT}")
         self.patches.append(np.ascontiguousarray(P))
+
+
+class _Expansion:
+    """Upper bounds on the patches and instances that running an instance makes, read from
+    the recorded requests without running them. Each instance counts the body defined under
+    its name when it is reached and definitions take effect in request order, as when they
+    run; a body met again under the same definitions is counted once, so a chain of objects
+    that each instance the previous one twice costs a step per object, not per patch."""
+
+    class Nesting(Exception):
+        """Instances nested more than :data:`MAX_NESTING` deep."""
+
+    class Instances(Exception):
+        """More instances counted one by one than the reader's limit allows."""
+
+    def __init__(self, reader):
+        self.reader = reader
+        self.defined = {"object": dict(reader.objects), "archive": dict(reader.archives)}
+        self.version = 0                   # changes whenever a name gets another body
+        self.memo = {}                     # id(body) -> (version, patches, instances)
+        self.running = []                  # (kind, name) being counted: recursion
+        self.visits = 0                    # bodies counted without the memo
+
+    def count(self, key, depth=0):
+        """``(patches, instances)`` of the instance of ``key`` (``(kind, name)``), itself
+        included."""
+        body = self.defined[key[0]].get(key[1])
+        if body is None or key in self.running:
+            return 0, 0                    # running it skips it or stops with an error
+        if depth >= MAX_NESTING:
+            raise self.Nesting
+        memo = self.memo.get(id(body))
+        if memo is not None and memo[0] == self.version:
+            return memo[1], memo[2]
+        # Each visit here is an instance that running makes too: so many of them that the
+        # memo does not help (definitions that keep changing) mean too many instances.
+        self.visits += 1
+        if self.visits > self.reader.max_patches:
+            raise self.Instances
+        version = self.version
+        patches, instances = 0, 1
+        self.running.append(key)
+        for event in self.reader.summary(body):
+            if isinstance(event, int):
+                patches += event
+            elif len(event) == 3:
+                kind, name, sub = event
+                if self.defined[kind].get(name) is not sub:
+                    self.defined[kind][name] = sub
+                    self.version += 1
+            else:
+                p, n = self.count(event, depth + 1)
+                patches += p
+                instances += n
+        self.running.pop()
+        self.memo[id(body)] = (version, patches, instances)
+        return patches, instances
+
+
+def _count_token(token):
+    """The integer of a number token or one-number array, or ``None``."""
+    value = token.value
+    if token.kind == _ARRAY and isinstance(value, np.ndarray) and len(value) == 1:
+        value = value[0]
+    elif token.kind != _NUMBER:
+        return None
+    value = float(value)
+    return int(value) if value.is_integer() else None
+
+
+def _segments(count_token, wrap_token, order) -> int:
+    """At most how many segments ``count`` points make along one direction of a patch mesh
+    (a basis step of 1 makes the most)."""
+    count = _count_token(count_token)
+    if count is None:
+        return 0
+    periodic = wrap_token.kind == _STRING and wrap_token.value == "periodic"
+    return max(count if periodic else count - order + 1, 0)
+
+
+def _patch_mesh_bound(args) -> int:
+    if len(args) < 5:
+        return 0
+    order = 2 if args[0].kind == _STRING and args[0].value == "bilinear" else 4
+    return _segments(args[1], args[2], order) * _segments(args[3], args[4], order)
+
+
+def _nu_patch_bound(args) -> int:
+    if len(args) < 10:
+        return 0
+    spans = 1
+    for count, order in ((args[0], args[1]), (args[5], args[6])):
+        count, order = _count_token(count), _count_token(order)
+        if count is None or order is None:
+            return 0
+        spans *= max(count - order + 1, 0)
+    return spans
+
+
+#: Geometry request -> a bound on the patches it makes, from its arguments (0 where they
+#: are malformed: running it stops with an error).
+_PATCH_BOUNDS = {"Patch": lambda args: 1, "PatchMesh": _patch_mesh_bound,
+                 "NuPatch": _nu_patch_bound}
 
 
 @dataclass
@@ -915,6 +1184,11 @@ class _Pending:
     flip: bool
     grids: list = field(default_factory=list)
     lines: list = field(default_factory=list)
+    requests: list = field(default_factory=list)      # their ids
+
+
+def _basis_key(basis: Basis):
+    return basis.name, basis.step, basis.matrix.tobytes()
 
 
 def _det(M) -> float:
