@@ -609,3 +609,71 @@ def test18_write_errors(tmp_path):
     (tmp_path / "plain_file").write_text("")
     with pytest.raises(OSError, match="cannot write"):
         write_usd(tmp_path / "plain_file" / "x.usda", dome()[None])
+
+
+# ---- Malformed files: every failure a UsdError naming the file ----
+
+def test19_text_that_is_not_utf8(tmp_path):
+    path = tmp_path / "latin1.usda"
+    path.write_bytes(b'#usda 1.0\ndef NurbsPatch "p\xfa"\n{\n}\n')
+    with pytest.raises(UsdError) as e:
+        load_patches(path)
+    assert str(e.value) == (f"{path}:2: byte 0xfa is not UTF-8 text (USD text files are UTF-8); "
+                            "OpenUSD cannot open the file")
+
+
+def test20_corrupt_crate_data_is_read_lazily(tmp_path):
+    # Stage.Open reads a .usdc's structure only; its arrays are read by attr.Get(). A points
+    # array whose stored length (the uint64 before its data) runs past the end of the file.
+    path = str(tmp_path / "corrupt.usdc")
+    P = f32(np.random.default_rng(3).random((2, 4, 4, 3)) + 0.125)
+    write_usd(path, P)
+    data = open(path, "rb").read()
+    at = data.find(P.transpose(0, 2, 1, 3).reshape(-1, 3).astype(np.float32).tobytes())
+    assert at > 8 and data[at - 8:at] == (32).to_bytes(8, "little")
+    with open(path, "wb") as f:
+        f.write(data[:at - 8] + (2**40).to_bytes(8, "little") + data[at:])
+    assert Usd.Stage.Open(path) is not None
+    with pytest.raises(UsdError, match=r"OpenUSD cannot read the data \(Zero-copy data range "
+                                       r"out-of-bounds") as e:
+        load_patches(path)
+    assert str(e.value).startswith(f"{path}: /patches: ")
+    assert "pxrInternal" not in str(e.value) and "crateFile.cpp" not in str(e.value)
+
+
+@pytest.mark.parametrize("authored, words", [
+    ("float[] points = [1, 2, 3, 4]", "points must be an array of 3-vectors, found a value of "
+                                      "type FloatArray"),
+    ("double points = 3", "points must be an array of 3-vectors"),
+    ('token uOrder = "four"', "uOrder must be an integer, found 'four'"),
+    ("double uOrder = 4.5", "uOrder must be an integer, found 4.5"),
+    ("int[] uVertexCount = [4]", "uVertexCount must be an integer"),
+    ('string uKnots = "x"', "uKnots must be an array of numbers, found a value of type str"),
+    ("double2[] vKnots = [(0, 0)]", "vKnots must be an array of numbers"),
+    ('string pointWeights = "w"', "pointWeights must be an array of numbers"),
+    ("int trimCurve:counts = 3", "trimmed surfaces are not supported (trimCurve:counts"),
+])
+def test21_attributes_of_other_types(tmp_path, authored, words):
+    # A file may author any type under a schema attribute's name.
+    name = authored.split(" = ")[0].split()[-1]
+    lines = {"points": "point3f[] points = [(0, 0, 0), (1, 0, 0), (0, 1, 0), (1, 1, 0)]",
+             "uVertexCount": "int uVertexCount = 2", "vVertexCount": "int vVertexCount = 2",
+             "uOrder": "int uOrder = 2", "vOrder": "int vOrder = 2",
+             "uKnots": "double[] uKnots = [0, 0, 1, 1]", "vKnots": "double[] vKnots = [0, 0, 1, 1]"}
+    lines[name] = authored
+    path = tmp_path / "typed.usda"
+    path.write_text('#usda 1.0\ndef NurbsPatch "p"\n{\n' + "\n".join(lines.values()) + "\n}\n")
+    with pytest.raises(UsdError) as e:
+        load_patches(path)
+    assert str(e.value).startswith(f"{path}: /p: "), e.value
+    assert words in str(e.value), e.value
+
+
+def test22_openusd_messages_are_short(tmp_path):
+    path = tmp_path / "syntax.usda"
+    path.write_text('#usda 1.0\ndef NurbsPatch "p" {\n  int uOrder = \n}\n')
+    with pytest.raises(UsdError) as e:
+        load_patches(path)
+    message = str(e.value)
+    assert message.startswith(f"{path}: OpenUSD cannot open the file (") and ":3:" in message
+    assert "pxrInternal" not in message and "\n" not in message, message

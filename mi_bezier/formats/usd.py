@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import tempfile
 from types import SimpleNamespace
 
@@ -101,10 +102,12 @@ def load_usd(filename, time: float | None = None) -> PatchModel:
         ``"NurbsPatch (guide)"`` for patches left out).
 
     Raises:
-        UsdError: for a missing or unreadable file, a stage without (visible) ``NurbsPatch``
-            prims, inconsistent counts, orders or knots, ranges outside the knot domain,
-            non-finite data, rational or trimmed patches, or a projective transform; the
-            message names the file and the prim path.
+        UsdError: for a missing or unreadable file (text that is not UTF-8, crate data
+            that OpenUSD cannot read), a stage without (visible) ``NurbsPatch`` prims,
+            attributes of another type than the schema's, inconsistent counts, orders or
+            knots, ranges outside the knot domain, non-finite data, rational or trimmed
+            patches, or a projective transform; the message names the file and the prim
+            path (or the line).
         ImportError: when OpenUSD's Python bindings are not installed.
     """
     pxr = _pxr()
@@ -115,34 +118,41 @@ def load_usd(filename, time: float | None = None) -> PatchModel:
         if not math.isfinite(time):
             raise ValueError(f"{filename}: time must be finite, got {time!r}")
     code = Usd.TimeCode.EarliestTime() if time is None else Usd.TimeCode(time)
-    stage = _open(Usd, filename)
+    stage = _open(pxr, filename)
 
     chunks, groups, skipped, first = [], {}, {}, 0
-    prims = iter(Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(
-        Usd.PrimDefaultPredicate)))
-    for prim in prims:
-        kind = str(prim.GetTypeName())
-        if prim.IsA(UsdGeom.PointInstancer):
-            _count(skipped, kind)
-            prims.PruneChildren()
-            continue
-        if not prim.IsA(UsdGeom.NurbsPatch):
-            if kind not in _STRUCTURE:
+    where = filename
+    # A binary (crate) file is read lazily: corrupt data fails in whichever call reads it.
+    try:
+        prims = iter(Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(
+            Usd.PrimDefaultPredicate)))
+        for prim in prims:
+            where = f"{filename}: {prim.GetPath()}"
+            kind = str(prim.GetTypeName())
+            if prim.IsA(UsdGeom.PointInstancer):
                 _count(skipped, kind)
-            continue
-        imageable = UsdGeom.Imageable(prim)
-        if imageable.ComputeVisibility(code) == UsdGeom.Tokens.invisible:
-            _count(skipped, "NurbsPatch (invisible)")
-            continue
-        purpose = imageable.ComputePurpose()
-        if purpose in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
-            # What a final-frame renderer draws: purposes "default" and "render".
-            _count(skipped, f"NurbsPatch ({purpose})")
-            continue
-        P = _read_patch(UsdGeom, prim, code, f"{filename}: {prim.GetPath()}")
-        chunks.append(P)
-        groups[str(prim.GetPath())] = (first, P.shape[0])
-        first += P.shape[0]
+                prims.PruneChildren()
+                continue
+            if not prim.IsA(UsdGeom.NurbsPatch):
+                if kind not in _STRUCTURE:
+                    _count(skipped, kind)
+                continue
+            imageable = UsdGeom.Imageable(prim)
+            if imageable.ComputeVisibility(code) == UsdGeom.Tokens.invisible:
+                _count(skipped, "NurbsPatch (invisible)")
+                continue
+            purpose = imageable.ComputePurpose()
+            if purpose in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
+                # What a final-frame renderer draws: purposes "default" and "render".
+                _count(skipped, f"NurbsPatch ({purpose})")
+                continue
+            P = _read_patch(UsdGeom, prim, code, where)
+            chunks.append(P)
+            groups[str(prim.GetPath())] = (first, P.shape[0])
+            first += P.shape[0]
+    except pxr.Tf.ErrorException as e:
+        detail = _message(e) or "its message is not UTF-8 text"
+        raise UsdError(f"{where}: OpenUSD cannot read the data ({detail})") from None
 
     if not chunks:
         found = ", ".join(f"{k} {v}" for k, v in skipped.items()) or "nothing"
@@ -222,24 +232,55 @@ def write_usd(filename, control_points, name: str = "patches", per_patch: bool =
 def _pxr():
     """OpenUSD's modules (``.Usd``, ``.UsdGeom``, ...), or an ImportError saying how to get them."""
     try:
-        from pxr import Sdf, Usd, UsdGeom, UsdUtils, Vt
+        from pxr import Sdf, Tf, Usd, UsdGeom, UsdUtils, Vt
     except ImportError as e:
         raise ImportError("USD files need OpenUSD's Python bindings (the usd-core package): "
                           'pip install "mi_bezier[usd]"') from e
-    return SimpleNamespace(Sdf=Sdf, Usd=Usd, UsdGeom=UsdGeom, UsdUtils=UsdUtils, Vt=Vt)
+    return SimpleNamespace(Sdf=Sdf, Tf=Tf, Usd=Usd, UsdGeom=UsdGeom, UsdUtils=UsdUtils, Vt=Vt)
 
 
-def _open(Usd, filename: str):
+def _open(pxr, filename: str):
     if not os.path.isfile(filename):
         raise UsdError(f"{filename}: cannot read the file (no such file)")
     try:
-        stage = Usd.Stage.Open(filename)
-    except Exception as e:  # pxr.Tf.ErrorException carries the parser's message
-        detail = " ".join(str(e).split())
+        stage = pxr.Usd.Stage.Open(filename)
+    except pxr.Tf.ErrorException as e:  # it carries the parser's message
+        detail = _message(e)
+        if detail is None:
+            raise _not_utf8(filename) from None
         raise UsdError(f"{filename}: OpenUSD cannot open the file ({detail})") from None
     if stage is None:
         raise UsdError(f"{filename}: OpenUSD cannot open the file")
     return stage
+
+
+#: One diagnostic of a ``pxr.Tf.ErrorException``: where in OpenUSD's sources, then the text.
+_TF_ERROR = re.compile(r"Error in '.*?' at line \d+ in file \S+ : '(.*?)'(?= Error in '|$)")
+
+
+def _message(error) -> str | None:
+    """The texts of an OpenUSD error's diagnostics, on one line; ``None`` when Python cannot
+    make a string of it (OpenUSD quotes the file's bytes, which may not be UTF-8)."""
+    try:
+        text = " ".join(str(error).split())
+    except UnicodeDecodeError:
+        return None
+    return "; ".join(dict.fromkeys(m.strip() for m in _TF_ERROR.findall(text))) or text
+
+
+def _not_utf8(filename: str) -> UsdError:
+    """The error for a file OpenUSD refused with a message Python cannot decode."""
+    with open(filename, "rb") as f:
+        data = f.read()
+    if not data.startswith((b"PXR-USDC", b"PK")):       # crate and .usdz files are binary
+        try:
+            data.decode("utf-8")
+        except UnicodeDecodeError as e:
+            line = data.count(b"\n", 0, e.start) + 1
+            return UsdError(f"{filename}:{line}: byte 0x{data[e.start]:02x} is not UTF-8 text "
+                            "(USD text files are UTF-8); OpenUSD cannot open the file")
+    return UsdError(f"{filename}: OpenUSD cannot open the file (its message is not UTF-8 "
+                    "text)")
 
 
 def _export(stage, path: str, filename: str) -> None:
@@ -267,7 +308,7 @@ def _read_patch(UsdGeom, prim, code, where: str) -> np.ndarray:
     points = patch.GetPointsAttr().Get(code)
     if points is None:
         raise UsdError(f"{where}: points is not authored")
-    points = np.array(points, dtype=np.float64).reshape(-1, 3)
+    points = _values(points, "points", where, width=3)
     if points.shape[0] != nu * nv:
         raise UsdError(f"{where}: {points.shape[0]} points, but uVertexCount * vVertexCount "
                        f"= {nu} * {nv} = {nu * nv}")
@@ -279,7 +320,7 @@ def _read_patch(UsdGeom, prim, code, where: str) -> np.ndarray:
                  patch.GetTrimCurveVertexCountsAttr(), patch.GetTrimCurveKnotsAttr(),
                  patch.GetTrimCurveRangesAttr(), patch.GetTrimCurvePointsAttr()):
         value = attr.Get(code)
-        if value is not None and len(value) > 0:
+        if value is not None and (not hasattr(value, "__len__") or len(value) > 0):
             raise UsdError(f"{where}: trimmed surfaces are not supported "
                            f"({attr.GetName()} is authored)")
 
@@ -305,7 +346,8 @@ def _direction(patch, d: str, code, where: str) -> dict:
     for key in ("count", "order", "knots"):
         if value[key] is None:
             raise UsdError(f"{where}: {names[key]} is not authored")
-    count, order = int(value["count"]), int(value["order"])
+    count = _integer(value["count"], names["count"], where)
+    order = _integer(value["order"], names["order"], where)
     if order < 2:
         raise UsdError(f"{where}: {names['order']} must be at least 2, got {order}")
     if order > 4:
@@ -315,7 +357,7 @@ def _direction(patch, d: str, code, where: str) -> dict:
     if count < order:
         raise UsdError(f"{where}: {names['count']} {count} is less than {names['order']} "
                        f"{order}")
-    knots = np.array(value["knots"], dtype=np.float64)
+    knots = _values(value["knots"], names["knots"], where)
     if knots.shape[0] != count + order:
         raise UsdError(f"{where}: {names['knots']} has {knots.shape[0]} values, but "
                        f"{names['count']} + {names['order']} = {count} + {order} = "
@@ -350,15 +392,42 @@ def _direction(patch, d: str, code, where: str) -> dict:
 
 def _check_weights(weights, count: int, where: str) -> None:
     """Accept absent or all-equal positive ``pointWeights`` (a constant weight cancels)."""
-    if weights is None or len(weights) == 0:
+    if weights is None:
         return
-    w = np.array(weights, dtype=np.float64)
+    w = _values(weights, "pointWeights", where)
+    if w.shape[0] == 0:
+        return
     if w.shape[0] != count:
         raise UsdError(f"{where}: pointWeights has {w.shape[0]} values for {count} points")
     if not (np.isfinite(w).all() and w[0] > 0 and (w == w[0]).all()):
         raise UsdError(f"{where}: rational patches are not supported (pointWeights range "
                        f"from {w.min()!r} to {w.max()!r}; only equal weights, such as all 1, "
                        "describe a polynomial surface)")
+
+
+def _values(value, name: str, where: str, width: int = 0) -> np.ndarray:
+    """An attribute's array value as float64 ``(n,)``, or ``(n, width)`` with ``width``. A
+    file may author another type under a schema attribute's name, or a value OpenUSD could
+    not parse: then an error naming the attribute."""
+    try:
+        array = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        array = None
+    if width and array is not None and array.shape == (0,):
+        array = array.reshape(0, width)
+    if array is None or array.shape[1:] != ((width,) if width else ()) or array.ndim == 0:
+        kind = f"{width}-vectors" if width else "numbers"
+        raise UsdError(f"{where}: {name} must be an array of {kind}, found a value of type "
+                       f"{type(value).__name__}")
+    return array
+
+
+def _integer(value, name: str, where: str) -> int:
+    """An attribute's integer value, or an error naming the attribute."""
+    if isinstance(value, (int, float, np.number)) and not isinstance(value, bool) and \
+            float(value).is_integer():
+        return int(value)
+    raise UsdError(f"{where}: {name} must be an integer, found {value!r}")
 
 
 def _world_affine(matrix, where: str):
