@@ -507,6 +507,9 @@ BAD = [
      7, "knots decrease at index 3"),
     ("bmat_missing", HEAD.replace("bezier", "bmatrix") + "step 1 1\n" + QUAD, 8,
      "needs a 'bmat u'"),
+    ("bmat_overflow", HEAD.replace("bezier", "bmatrix") + "step 1 1\nbmat u 1e308 -1e308 1e308 "
+     "1e308\nbmat v 1 -1 0 1\n" + QUAD, 10, "bmatrix': the matrix's Bezier form is beyond "
+     "float64's range"),
     ("bmat_size", HEAD.replace("bezier", "bmatrix") + "step 1 1\nbmat u 1 -1 0\n"
      + "bmat v 1 -1 0 1\n" + QUAD, 10, "bmat u on line 8 has 3 numbers; degree 1 needs 4"),
     ("step_missing", HEAD.replace("bezier", "bmatrix") + QUAD, 7, "needs a 'step su sv'"),

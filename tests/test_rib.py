@@ -755,6 +755,8 @@ ERRORS = [
     ("not_finite", ['Patch "bilinear" "P" [0 0 0 1e999 0 0 0 1 0 1 1 0]'], 1, "not finite"),
     ("rational", ['Patch "bilinear" "Pw" [0 0 0 1  1 0 0 2  0 1 0 1  1 1 0 1]'], 1,
      "rational patches are not supported (\"Pw\" point 1 has w = 2.0"),
+    ("basis_overflow", ['Basis [1e308 1e308 0 0 0 1e308 0 0 0 0 1e308 0 0 0 0 1e308] 1 "bezier" 3',
+                        P16], 2, "the matrix's Bezier form is beyond float64's range"),
     ("rational_nupatch", ['NuPatch 2 2 [0 0 1 1] 0 1 2 2 [0 0 1 1] 0 1 "Pw" '
                           '[0 0 0 1 1 0 0 1 0 1 0 1 1 1 0 0.5]'], 1, "rational patches"),
 ]
@@ -963,3 +965,21 @@ def test42_integers_beyond_int64():
     name = "123456789012345678901234567890"
     assert parse(f"ObjectBegin {name}", SQUARE, "ObjectEnd",
                  f"ObjectInstance {name}").patch_count == 1
+
+
+def test43_transforms_of_huge_and_tiny_numbers():
+    # Rotate and Skew use their vectors' directions only, whatever their size.
+    for big, unit in (("Rotate 90 1e308 1e308 0", "Rotate 90 1 1 0"),
+                      ("Rotate 90 0 0 1e-320", "Rotate 90 0 0 1"),
+                      ("Skew 30 1e308 0 0 0 1e308 0", "Skew 30 1 0 0 0 1 0"),
+                      ("Skew 30 0 1e-320 0 1e-320 0 0", "Skew 30 0 1 0 1 0 0")):
+        np.testing.assert_allclose(parse(big, SQUARE).control_points,
+                                   parse(unit, SQUARE).control_points, atol=1e-15)
+    # A mirroring by tiny scales turns the patch as a unit mirroring does (the determinant,
+    # 1e-900, is below float64's range).
+    tiny = parse("Scale 1e-300 1e-300 -1e-300", SQUARE).control_points
+    np.testing.assert_allclose(tiny / 1e-300, parse("Scale 1 1 -1", SQUARE).control_points,
+                               rtol=1e-15)
+    # A transform that overflows is refused where it is made.
+    with pytest.raises(RibError, match=r"^test\.rib:2: Scale: the current transform overflows"):
+        parse("Scale 1e200 1 1", "Scale 1e200 1 1", SQUARE)

@@ -131,9 +131,16 @@ def to_bezier(basis: Basis) -> np.ndarray:
     Lower orders come out degree-elevated to cubic. The entries are computed in exact rational
     arithmetic and rounded once; a matrix entry that is the float64 rounding of a simple
     fraction (``1/6``, ``1/2``) is taken as that fraction, so the B-spline's zeros stay zeros.
+
+    Raises:
+        ValueError: when an entry of ``C`` is beyond float64's range.
     """
     matrix = np.ascontiguousarray(basis.matrix, dtype=np.float64)
-    return _to_bezier(matrix.shape[0], matrix.tobytes()).copy()
+    try:
+        return _to_bezier(matrix.shape[0], matrix.tobytes()).copy()
+    except OverflowError:
+        raise ValueError(f"basis {basis.name!r}: the matrix's Bezier form is beyond float64's "
+                         "range") from None
 
 
 @lru_cache(maxsize=256)

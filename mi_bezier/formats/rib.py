@@ -599,7 +599,7 @@ class _Reader:
                                      "that already holds geometry)")
         self.push("World", r.line)
         ctm = self.attributes.ctm
-        self.world_sign = -1.0 if _det(ctm) < 0 else 1.0
+        self.world_sign = -1.0 if _det_sign(ctm) < 0 else 1.0
         self.camera = ctm
         self.attributes.ctm = _IDENTITY
         self.in_world = True
@@ -737,8 +737,15 @@ class _Reader:
 
     # ---- Transforms ----
 
-    def concat(self, M):
-        self.attributes.ctm = M @ self.attributes.ctm
+    def concat(self, r, M):
+        with np.errstate(all="ignore"):  # an overflow is reported just below
+            self.set_transform(r, M @ self.attributes.ctm)
+
+    def set_transform(self, r, M):
+        if not np.isfinite(M).all():
+            raise self.error(r.line, f"{r.name}: the current transform overflows (it is not "
+                                     "finite)")
+        self.attributes.ctm = M
 
     def identity(self, r):
         self.flat_numbers(r, 0)
@@ -748,23 +755,22 @@ class _Reader:
         self.attributes.ctm = self.flat_numbers(r, 16).reshape(4, 4)
 
     def concat_transform(self, r):
-        self.concat(self.flat_numbers(r, 16).reshape(4, 4))
+        self.concat(r, self.flat_numbers(r, 16).reshape(4, 4))
 
     def translate(self, r):
         M = np.eye(4)
         M[3, :3] = self.flat_numbers(r, 3)
-        self.concat(M)
+        self.concat(r, M)
 
     def scale(self, r):
-        self.concat(np.diag(np.append(self.flat_numbers(r, 3), 1.0)))
+        self.concat(r, np.diag(np.append(self.flat_numbers(r, 3), 1.0)))
 
     def rotate(self, r):
         angle, *axis = self.flat_numbers(r, 4)
-        axis = np.array(axis)
-        length = np.linalg.norm(axis)
-        if length == 0:
+        axis = _direction(np.array(axis))
+        if axis is None:
             raise self.error(r.line, "Rotate: the axis is the zero vector")
-        x, y, z = axis / length
+        x, y, z = axis
         c, s = math.cos(math.radians(angle)), math.sin(math.radians(angle))
         # Rodrigues' rotation (column vectors), transposed for RenderMan's row vectors.
         R = np.array([[c + x * x * (1 - c), x * y * (1 - c) - z * s, x * z * (1 - c) + y * s],
@@ -772,15 +778,16 @@ class _Reader:
                       [z * x * (1 - c) - y * s, z * y * (1 - c) + x * s, c + z * z * (1 - c)]])
         M = np.eye(4)
         M[:3, :3] = R.T
-        self.concat(M)
+        self.concat(r, M)
 
     def skew(self, r):
         """Shear along ``v2`` turning ``v1`` by ``angle`` towards ``v2`` (spec ``RiSkew``)."""
         values = self.flat_numbers(r, 7)
-        angle, v1, v2 = values[0], values[1:4], values[4:7]
-        if np.linalg.norm(v2) == 0:
+        angle, v1, a = values[0], _direction(values[1:4]), _direction(values[4:7])
+        if a is None:
             raise self.error(r.line, "Skew: the second vector is the zero vector")
-        a = v2 / np.linalg.norm(v2)
+        if v1 is None:
+            raise self.error(r.line, "Skew: the two vectors are parallel (or the first is zero)")
         alpha = float(v1 @ a)
         perpendicular = v1 - alpha * a
         beta = float(np.linalg.norm(perpendicular))
@@ -796,7 +803,7 @@ class _Reader:
                                      "angle between the two vectors)")
         M = np.eye(4)
         M[:3, :3] += (math.tan(turned) - math.tan(phi)) * np.outer(b, a)
-        self.concat(M)
+        self.concat(r, M)
 
     def perspective(self, r):
         if self.in_world:
@@ -833,11 +840,12 @@ class _Reader:
                                      f"system {name!r}")
         if self.in_world:
             try:
-                M = M @ np.linalg.inv(self.camera)
+                with np.errstate(all="ignore"):  # an overflow is reported by set_transform
+                    M = M @ np.linalg.inv(self.camera)
             except np.linalg.LinAlgError:
                 raise self.error(r.line, "CoordSysTransform: the camera transform is "
                                          "singular") from None
-        self.attributes.ctm = M
+        self.set_transform(r, M)
 
     # ---- Attributes ----
 
@@ -849,7 +857,7 @@ class _Reader:
         elif value == "inside":
             self.attributes.mismatch = True
         elif value in ("lh", "rh"):
-            system_rh = self.world_sign * _det(self.attributes.ctm) < 0
+            system_rh = self.world_sign * _det_sign(self.attributes.ctm) < 0
             self.attributes.mismatch = (value == "rh") != system_rh
         else:
             raise self.error(r.line, f"Orientation must be \"lh\", \"rh\", \"inside\" or "
@@ -1049,7 +1057,7 @@ class _Reader:
             raise self.error(r.line, f"{r.name}: the current transform is projective (its "
                                      "last column is not [0 0 0 w]); not supported")
         matrix = ctm / ctm[3, 3] if ctm[3, 3] != 1 else ctm
-        result = matrix, (_det(matrix) < 0) != mismatch
+        result = matrix, (_det_sign(matrix) < 0) != mismatch
         self.placed = (ctm, mismatch, result)
         return result
 
@@ -1187,12 +1195,24 @@ class _Pending:
     requests: list = field(default_factory=list)      # their ids
 
 
+def _direction(v):
+    """The unit vector along ``v``, or ``None`` for the zero vector. Scaled by its largest
+    component first, so that the norm of a vector of huge or tiny numbers is finite and not 0."""
+    largest = np.abs(v).max()
+    if largest == 0:
+        return None
+    v = v / largest
+    return v / np.linalg.norm(v)
+
+
 def _basis_key(basis: Basis):
     return basis.name, basis.step, basis.matrix.tobytes()
 
 
-def _det(M) -> float:
-    return float(np.linalg.det(M[:3, :3]))
+def _det_sign(M) -> float:
+    """The sign (-1, 0 or 1) of the determinant of ``M``'s linear part, which a product of
+    huge or tiny scales does not overflow."""
+    return float(np.linalg.slogdet(M[:3, :3])[0])
 
 
 def _parametric_xy(P, Su, Sv):
