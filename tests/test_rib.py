@@ -920,6 +920,16 @@ def test39_the_bound_follows_definitions_made_by_instances():
         parse_rib(text, "t.rib", max_patches=17)
     # After it ran, "leaf" is the mesh at the top level too.
     assert parse_rib(text + 'ObjectInstance "leaf"\n', "t.rib", max_patches=27).patch_count == 27
+    # Objects that redefine a helper twice per run, each helper instancing the level below:
+    # 2^29 patches, refused at once (the bound remembers what each body's count depended on).
+    lines = [f"ObjectBegin 0 {SQUARE} ObjectEnd"]
+    lines += [f'ObjectBegin {k} ObjectBegin "h{k}" ObjectInstance {k - 1} ObjectEnd ObjectInstance '
+              f'"h{k}" ObjectBegin "h{k}" Translate 1 0 0 ObjectInstance {k - 1} ObjectEnd '
+              f'ObjectInstance "h{k}" ObjectEnd' for k in range(1, 30)]
+    error, seconds, peak = bounded(lambda: parse(*lines, "ObjectInstance 29"))
+    assert str(error).startswith("test.rib:31: ObjectInstance 29 makes up to 536,870,912 "
+                                 "patches"), error
+    assert seconds < 1 and peak < 20, (seconds, peak)
 
 
 def test40_instances_convert_their_patches_under_their_own_basis():

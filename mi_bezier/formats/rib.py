@@ -1082,8 +1082,9 @@ class _Expansion:
     """Upper bounds on the patches and instances that running an instance makes, read from
     the recorded requests without running them. Each instance counts the body defined under
     its name when it is reached and definitions take effect in request order, as when they
-    run; a body met again under the same definitions is counted once, so a chain of objects
-    that each instance the previous one twice costs a step per object, not per patch."""
+    run. A body's count is kept with the definitions it read and the ones it made: met again
+    while those it read are unchanged, it is counted in one step, so a chain of objects that
+    each instance the previous one twice costs a step per object, not per patch."""
 
     class Nesting(Exception):
         """Instances nested more than :data:`MAX_NESTING` deep."""
@@ -1093,46 +1094,62 @@ class _Expansion:
 
     def __init__(self, reader):
         self.reader = reader
-        self.defined = {"object": dict(reader.objects), "archive": dict(reader.archives)}
-        self.version = 0                   # changes whenever a name gets another body
-        self.memo = {}                     # id(body) -> (version, patches, instances)
-        self.running = []                  # (kind, name) being counted: recursion
-        self.visits = 0                    # bodies counted without the memo
+        self.defined = {("object", name): body for name, body in reader.objects.items()}
+        self.defined.update({("archive", name): body for name, body in reader.archives.items()})
+        self.memo = {}       # id(body) -> (reads, writes, patches, instances)
+        self.frames = []     # (reads, writes) of each body being counted: {(kind, name): body}
+        self.running = []    # (kind, name) being counted: recursion
+        self.visits = 0      # bodies counted request by request
 
     def count(self, key, depth=0):
         """``(patches, instances)`` of the instance of ``key`` (``(kind, name)``), itself
         included."""
-        body = self.defined[key[0]].get(key[1])
+        body = self.defined.get(key)
+        self.depend({key: body}, {})
         if body is None or key in self.running:
             return 0, 0                    # running it skips it or stops with an error
         if depth >= MAX_NESTING:
             raise self.Nesting
         memo = self.memo.get(id(body))
-        if memo is not None and memo[0] == self.version:
-            return memo[1], memo[2]
-        # Each visit here is an instance that running makes too: so many of them that the
-        # memo does not help (definitions that keep changing) mean too many instances.
+        if memo is not None and all(self.defined.get(k) is b for k, b in memo[0].items()):
+            self.defined.update(memo[1])
+            self.depend(memo[0], memo[1])
+            return memo[2], memo[3]
+        # Each visit here is an instance that running makes too: so many of them means too
+        # many instances.
         self.visits += 1
         if self.visits > self.reader.max_patches:
             raise self.Instances
-        version = self.version
+        reads, writes = frame = ({}, {})
         patches, instances = 0, 1
+        self.frames.append(frame)
         self.running.append(key)
         for event in self.reader.summary(body):
             if isinstance(event, int):
                 patches += event
             elif len(event) == 3:
                 kind, name, sub = event
-                if self.defined[kind].get(name) is not sub:
-                    self.defined[kind][name] = sub
-                    self.version += 1
+                self.defined[kind, name] = writes[kind, name] = sub
             else:
                 p, n = self.count(event, depth + 1)
                 patches += p
                 instances += n
         self.running.pop()
-        self.memo[id(body)] = (version, patches, instances)
+        self.frames.pop()
+        self.memo[id(body)] = (reads, writes, patches, instances)
+        self.depend(reads, writes)
         return patches, instances
+
+    def depend(self, reads, writes):
+        """Record in the body being counted that it read ``reads`` (the definitions as they
+        were when read) and made ``writes``."""
+        if not self.frames:
+            return
+        own_reads, own_writes = self.frames[-1]
+        for key, body in reads.items():
+            if key not in own_writes:
+                own_reads.setdefault(key, body)
+        own_writes.update(writes)
 
 
 def _count_token(token):
