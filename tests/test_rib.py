@@ -972,6 +972,10 @@ def test42_integers_beyond_int64():
     with pytest.raises(RibError, match=r"^test\.rib:1: PatchMesh: nu must be an integer, got "
                                        r"inf"):
         parse(f'PatchMesh "bilinear" {huge} "nonperiodic" 2 "nonperiodic" "P" [0 0 0]')
+    # 400 digits: an int, which numpy refused to make a float64 (OverflowError).
+    with pytest.raises(RibError, match=r"^test\.rib:1: Translate: its numbers are not all "
+                                       r"finite"):
+        parse("Translate " + "9" * 400 + " 0 0", SQUARE)
     name = "123456789012345678901234567890"
     assert parse(f"ObjectBegin {name}", SQUARE, "ObjectEnd",
                  f"ObjectInstance {name}").patch_count == 1
