@@ -677,3 +677,18 @@ def test22_openusd_messages_are_short(tmp_path):
     message = str(e.value)
     assert message.startswith(f"{path}: OpenUSD cannot open the file (") and ":3:" in message
     assert "pxrInternal" not in message and "\n" not in message, message
+
+
+def test23_crate_names_that_are_not_utf8(tmp_path):
+    # A crate file's tokens are compressed, but their first letters are stored as written:
+    # the type name "NurbsPatch" with one byte made 0xE7 is not UTF-8.
+    path = str(tmp_path / "names.usdc")
+    write_usd(path, dome()[None])
+    data = bytearray(open(path, "rb").read())
+    at = data.find(b"Nurbs")
+    assert at > 0
+    data[at + 2] = 0xE7
+    open(path, "wb").write(data)
+    with pytest.raises(UsdError) as e:
+        load_patches(path)
+    assert str(e.value) == f"{path}: /patches: a name or value is not UTF-8 text (a corrupt file?)"

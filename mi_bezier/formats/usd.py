@@ -122,11 +122,13 @@ def load_usd(filename, time: float | None = None) -> PatchModel:
 
     chunks, groups, skipped, first = [], {}, {}, 0
     where = filename
-    # A binary (crate) file is read lazily: corrupt data fails in whichever call reads it.
+    # A binary (crate) file is read lazily: corrupt data fails in whichever call reads it,
+    # as an OpenUSD error, or as a UnicodeDecodeError for a name that is not UTF-8.
     try:
         prims = iter(Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(
             Usd.PrimDefaultPredicate)))
         for prim in prims:
+            where = filename                        # until the path itself is read
             where = f"{filename}: {prim.GetPath()}"
             kind = str(prim.GetTypeName())
             if prim.IsA(UsdGeom.PointInstancer):
@@ -153,6 +155,9 @@ def load_usd(filename, time: float | None = None) -> PatchModel:
     except pxr.Tf.ErrorException as e:
         detail = _message(e) or "its message is not UTF-8 text"
         raise UsdError(f"{where}: OpenUSD cannot read the data ({detail})") from None
+    except UnicodeDecodeError:
+        raise UsdError(f"{where}: a name or value is not UTF-8 text (a corrupt file?)"
+                       ) from None
 
     if not chunks:
         found = ", ".join(f"{k} {v}" for k, v in skipped.items()) or "nothing"
