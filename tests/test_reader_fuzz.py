@@ -12,6 +12,8 @@ has finite ``(N, 4, 4, 3)`` control points with ``N > 0``.
 
 The mutants come from one seed, printed by the test; ``MI_BEZIER_FUZZ_SEED=<seed>`` repeats a
 run, and a failure names the case (its operation and file, kept under pytest's ``tmp_path``).
+OpenUSD parses a ``.usdc`` in C++: among thousands of its byte mutants a rare one crashes or
+stalls ``Usd.Stage.Open`` itself, which no Python reader can catch; another seed may draw one.
 """
 
 import gzip

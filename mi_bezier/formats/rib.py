@@ -1094,8 +1094,7 @@ class _Expansion:
 
     def __init__(self, reader):
         self.reader = reader
-        self.defined = {("object", name): body for name, body in reader.objects.items()}
-        self.defined.update({("archive", name): body for name, body in reader.archives.items()})
+        self.made = {}       # definitions made while counting: {(kind, name): body}
         self.memo = {}       # id(body) -> (reads, writes, patches, instances)
         self.frames = []     # (reads, writes) of each body being counted: {(kind, name): body}
         self.running = []    # (kind, name) being counted: recursion
@@ -1104,15 +1103,15 @@ class _Expansion:
     def count(self, key, depth=0):
         """``(patches, instances)`` of the instance of ``key`` (``(kind, name)``), itself
         included."""
-        body = self.defined.get(key)
+        body = self.defined(key)
         self.depend({key: body}, {})
         if body is None or key in self.running:
             return 0, 0                    # running it skips it or stops with an error
         if depth >= MAX_NESTING:
             raise self.Nesting
         memo = self.memo.get(id(body))
-        if memo is not None and all(self.defined.get(k) is b for k, b in memo[0].items()):
-            self.defined.update(memo[1])
+        if memo is not None and all(self.defined(k) is b for k, b in memo[0].items()):
+            self.made.update(memo[1])
             self.depend(memo[0], memo[1])
             return memo[2], memo[3]
         # Each visit here is an instance that running makes too: so many of them means too
@@ -1129,7 +1128,7 @@ class _Expansion:
                 patches += event
             elif len(event) == 3:
                 kind, name, sub = event
-                self.defined[kind, name] = writes[kind, name] = sub
+                self.made[kind, name] = writes[kind, name] = sub
             else:
                 p, n = self.count(event, depth + 1)
                 patches += p
@@ -1139,6 +1138,13 @@ class _Expansion:
         self.memo[id(body)] = (reads, writes, patches, instances)
         self.depend(reads, writes)
         return patches, instances
+
+    def defined(self, key):
+        """The body defined under ``key`` now, or ``None``."""
+        if key in self.made:
+            return self.made[key]
+        kind, name = key
+        return (self.reader.objects if kind == "object" else self.reader.archives).get(name)
 
     def depend(self, reads, writes):
         """Record in the body being counted that it read ``reads`` (the definitions as they
