@@ -898,6 +898,15 @@ def test38_nesting_is_bounded():
         return parse(*lines, f"ObjectInstance {depth}")
 
     assert chain(63).patch_count == 1                    # 64 instances, one inside the other
+    # A chain counted once at the top, then instanced 30 deeper: refused before it runs too.
+    lines = [f"ObjectBegin 0 {SQUARE} ObjectEnd"]
+    lines += [f"ObjectBegin {k} ObjectInstance {k - 1} ObjectEnd" for k in range(1, 41)]
+    lines += ["ObjectInstance 40", 'ObjectBegin "w0" ObjectInstance 40 ObjectEnd']
+    lines += [f'ObjectBegin "w{k}" ObjectInstance "w{k - 1}" ObjectEnd' for k in range(1, 30)]
+    with pytest.raises(RibError, match=r"^test\.rib:73: ObjectInstance 'w29': objects and "
+                                       r"archives are instanced inside each other more than "
+                                       r"64 deep"):
+        parse(*lines, 'ObjectInstance "w29"')
     for depth in (64, 1000):                             # 1000 overflowed Python's stack
         with pytest.raises(RibError, match=rf"^test\.rib:{depth + 2}: ObjectInstance {depth}: "
                                            r"objects and archives are instanced inside each "

@@ -409,6 +409,7 @@ class _Reader:
         self.recorded = 0                  # > 0 while running recorded requests
         self.definitions = {}              # (id(requests), i) -> (requests, end, body)
         self.summaries = {}                # id(body) -> (body, what it makes; see summary)
+        self.expansions = {}               # what _Expansion found for each body
         self.converted = {}                # geometry of recorded requests (object_space)
         self.instances = 0                 # instances run so far
         self.patch_count = 0               # patches kept so far
@@ -661,7 +662,7 @@ class _Reader:
             return
         limit = self.max_patches
         try:
-            patches, instances = _Expansion(self).count(key)
+            patches, instances, _ = _Expansion(self).count(key)
         except _Expansion.Nesting:
             raise self.error(r.line, f"{r.name} {key[1]!r}: objects and archives are "
                                      f"instanced inside each other more than {MAX_NESTING} "
@@ -1082,9 +1083,10 @@ class _Expansion:
     """Upper bounds on the patches and instances that running an instance makes, read from
     the recorded requests without running them. Each instance counts the body defined under
     its name when it is reached and definitions take effect in request order, as when they
-    run. A body's count is kept with the definitions it read and the ones it made: met again
-    while those it read are unchanged, it is counted in one step, so a chain of objects that
-    each instance the previous one twice costs a step per object, not per patch."""
+    run. A body's count is kept (for the whole file) with the definitions it read and the ones
+    it made: met again while those it read are unchanged, it is counted in one step, so a chain
+    of objects that each instance the previous one twice costs a step per object, not per
+    patch."""
 
     class Nesting(Exception):
         """Instances nested more than :data:`MAX_NESTING` deep."""
@@ -1095,32 +1097,35 @@ class _Expansion:
     def __init__(self, reader):
         self.reader = reader
         self.made = {}       # definitions made while counting: {(kind, name): body}
-        self.memo = {}       # id(body) -> (reads, writes, patches, instances)
+        self.memo = reader.expansions   # id(body) -> (reads, writes, patches, instances,
+        #                                  how deep its instances nest, itself included)
         self.frames = []     # (reads, writes) of each body being counted: {(kind, name): body}
         self.running = []    # (kind, name) being counted: recursion
         self.visits = 0      # bodies counted request by request
 
     def count(self, key, depth=0):
-        """``(patches, instances)`` of the instance of ``key`` (``(kind, name)``), itself
-        included."""
+        """``(patches, instances, nesting)`` of the instance of ``key`` (``(kind, name)``) at
+        ``depth`` instances inside others, itself included."""
         body = self.defined(key)
         self.depend({key: body}, {})
         if body is None or key in self.running:
-            return 0, 0                    # running it skips it or stops with an error
+            return 0, 0, 0                 # running it skips it or stops with an error
         if depth >= MAX_NESTING:
             raise self.Nesting
         memo = self.memo.get(id(body))
         if memo is not None and all(self.defined(k) is b for k, b in memo[0].items()):
+            if depth + memo[4] > MAX_NESTING:
+                raise self.Nesting
             self.made.update(memo[1])
             self.depend(memo[0], memo[1])
-            return memo[2], memo[3]
+            return memo[2:]
         # Each visit here is an instance that running makes too: so many of them means too
         # many instances.
         self.visits += 1
         if self.visits > self.reader.max_patches:
             raise self.Instances
         reads, writes = frame = ({}, {})
-        patches, instances = 0, 1
+        patches, instances, nesting = 0, 1, 1
         self.frames.append(frame)
         self.running.append(key)
         for event in self.reader.summary(body):
@@ -1130,14 +1135,15 @@ class _Expansion:
                 kind, name, sub = event
                 self.made[kind, name] = writes[kind, name] = sub
             else:
-                p, n = self.count(event, depth + 1)
+                p, n, d = self.count(event, depth + 1)
                 patches += p
                 instances += n
+                nesting = max(nesting, d + 1)
         self.running.pop()
         self.frames.pop()
-        self.memo[id(body)] = (reads, writes, patches, instances)
+        self.memo[id(body)] = (reads, writes, patches, instances, nesting)
         self.depend(reads, writes)
-        return patches, instances
+        return patches, instances, nesting
 
     def defined(self, key):
         """The body defined under ``key`` now, or ``None``."""
