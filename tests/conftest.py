@@ -17,6 +17,8 @@ SINGLE = ("scalar_rgb", "scalar_spectral", "llvm_ad_rgb", "llvm_ad_mono", "llvm_
 GROUPS = {
     "all_rgb": ("scalar_rgb", "llvm_ad_rgb", "cuda_ad_rgb"),
     "vec_rgb": ("llvm_ad_rgb", "cuda_ad_rgb"),
+    # The JIT variants a user can pick for the exact integrators (cuda skips without a GPU).
+    "jit": ("llvm_ad_rgb", "llvm_ad_mono", "llvm_ad_spectral", "cuda_ad_rgb"),
     "all": ("scalar_rgb", "scalar_spectral", "llvm_ad_rgb", "llvm_ad_mono", "llvm_ad_spectral",
             "cuda_ad_rgb"),
 }

@@ -97,7 +97,7 @@ def direct_scene(integrator_bezier, occluder=True, texture=False, flip=False):
 
 
 @pytest.mark.parametrize("texture", [False, True])
-def test03_direct_light_matches_native(variant_llvm_ad_rgb, texture):
+def test03_direct_light_matches_native(variants_jit, texture):
     """Point light, diffuse Bézier plane, a sphere casting a shadow: with max_depth 2 the
     image is deterministic given the camera rays, which the same seed makes identical, so
     `exact_path` must match native `path` pixel for pixel (up to silhouette pixels)."""
@@ -137,7 +137,7 @@ def test04_area_light_on_patch(variant_llvm_ad_rgb, shape, max_error):
     assert abs(means[1] - means[0]) < 0.02 * means[0], means
 
 
-def test05_flip_normals_one_sided_emitter(variant_llvm_ad_rgb):
+def test05_flip_normals_one_sided_emitter(variants_jit):
     """An area emitter emits on the side of its normal: seen from +z, a plane patch with
     normal +z is bright, with flip_normals dark, exactly as in native `path`."""
     from test_integrators import bezier
@@ -148,8 +148,33 @@ def test05_flip_normals_one_sided_emitter(variant_llvm_ad_rgb):
                            emitter={"type": "area", "radiance": {"type": "rgb", "value": 1.0}})})
         values = [np.array(mi.render(scene, integrator=mi.load_dict({"type": k}), spp=1))
                   [RES // 2, RES // 2, 0] for k in ("path", "exact_path")]
-        assert values[0] == pytest.approx(0.0 if flip else 1.0, abs=1e-6)
+        if flip or not mi.is_spectral:
+            assert values[0] == pytest.approx(0.0 if flip else 1.0, abs=1e-6)
+        else:   # one sampled wavelength of a flat RGB spectrum, developed to RGB
+            assert values[0] > 0.5
         assert values[1] == pytest.approx(values[0], abs=1e-6)
+
+
+@pytest.mark.parametrize("max_depth", [0, 1, 2])
+def test05b_max_depth_as_native(variants_jit, max_depth):
+    """`max_depth` means what it means in native `path`: 0 renders nothing (not even a
+    directly visible emitter, and alpha 0), 1 only what is directly visible."""
+    from test_integrators import bezier
+    scene = mi.load_dict({
+        "type": "scene", "sensor": orthographic(),
+        "floor": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale(3.0),
+                  "bsdf": {"type": "diffuse"}},
+        "lamp": bezier("plane", to_world=mi.ScalarTransform4f().translate([0, 0, 0.5]),
+                       emitter={"type": "area", "radiance": {"type": "rgb", "value": 1.0}})})
+    images = [np.array(mi.render(scene, spp=1, seed=2, integrator=mi.load_dict(
+        {"type": kind, "max_depth": max_depth}))) for kind in ("path", "exact_path")]
+    assert images[0].shape == images[1].shape
+    if max_depth == 0:
+        assert np.all(images[1] == 0.0) and np.all(images[0] == 0.0)
+    else:
+        assert images[0][RES // 2, RES // 2, 0] > 0.5           # the lamp is seen directly
+        close = np.abs(images[1] - images[0]) <= 1e-3
+        assert close.mean() > 0.97
 
 
 def test06_to_world_position(variant_llvm_ad_rgb):

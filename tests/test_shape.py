@@ -386,3 +386,33 @@ def test19_to_world_applied_per_chunk(variant_llvm_ad_rgb, monkeypatch):
     reference = tessellate(whole, shape.world_max_error)
     for key in ("positions", "normals", "faces", "texcoords"):
         np.testing.assert_array_equal(getattr(shape.tessellation, key), getattr(reference, key))
+
+
+def test20_control_points_the_only_geometry_parameter(variant_llvm_ad_rgb):
+    """The triangle buffers are derived from the control points: `mi.traverse` shows them
+    read-only (writing one raises), so the mesh (`aov`) and the exact surface (`exact_aov`)
+    cannot drift apart; `control_points` moves both, and the materials stay writable."""
+    scene = mi.load_dict({
+        "type": "scene",
+        "sensor": {"type": "orthographic", "to_world": mi.ScalarTransform4f().look_at(
+            origin=[0, 0, 5], target=[0, 0, 0], up=[0, 1, 0]),
+            "film": {"type": "hdrfilm", "width": 8, "height": 8}},
+        "floor": {"type": "bezier", "bpt": QUAD, "bsdf": {"type": "diffuse"}}})
+    params = mi.traverse(scene)
+    for key in ("vertex_positions", "vertex_normals", "vertex_texcoords", "faces",
+                "face_patch_index"):
+        assert params.flags(f"floor.{key}") & mi.ParamFlags.ReadOnly, key
+        with pytest.raises(Exception, match="Read-Only"):
+            params[f"floor.{key}"] = params[f"floor.{key}"] + 1
+    assert not params.flags("floor.control_points") & mi.ParamFlags.ReadOnly
+    params["floor.bsdf.reflectance.value"] = 0.25          # other parameters stay writable
+    P = np.array(params["floor.control_points"])
+    P[..., 2] += 1.0
+    params["floor.control_points"] = mi.TensorXf(P)
+    params.update()
+    depths = []
+    for kind in ("aov", "exact_aov"):
+        image = np.array(mi.render(scene, spp=1, integrator=mi.load_dict(
+            {"type": kind, "aovs": "p:position"})))
+        depths.append(image[..., 2])
+    assert np.allclose(depths[0], 1.0, atol=1e-6) and np.allclose(depths[1], 1.0, atol=1e-6)

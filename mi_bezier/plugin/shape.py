@@ -362,7 +362,16 @@ class BezierShapeBase:
     # ---- Differentiable control points ----
 
     def traverse(self, callback):
-        mi.Mesh.traverse(self, callback)
+        """The shape's parameters: ``control_points`` is its only geometry parameter.
+
+        The triangle buffers (``vertex_positions``, ``faces``, ...) are derived from the
+        control points, so they are exposed read-only: writing them would let the mesh
+        and the exact surface drift apart. The shape writes them itself (see
+        :func:`fill_mesh_buffers`)."""
+        if getattr(self, "_writing_buffers", False):
+            mi.Mesh.traverse(self, callback)
+        else:
+            mi.Mesh.traverse(self, _read_only_buffers(callback))
         callback.put("control_points", self._control_points_param,
                      mi.ParamFlags.Differentiable | mi.ParamFlags.Discontinuous)
 
@@ -411,7 +420,7 @@ class BezierShapeBase:
         self.tessellation = mesh
         self.face_patch_index = mesh.face_patch_index
         self._weld = _weld_sources(mesh)
-        params = mi.traverse(self)
+        params = _buffer_parameters(self)
         params["faces"] = type(params["faces"])(mesh.faces.reshape(-1))
         params["vertex_texcoords"] = type(params["vertex_texcoords"])(
             mesh.texcoords.reshape(-1))
@@ -422,7 +431,7 @@ class BezierShapeBase:
     def _write_vertices(self, params):
         """Vertex positions and normals from the current control points at the vertices'
         ``(patch, u, v)`` (differentiable), written through ``params`` (this shape's
-        ``mi.traverse``), which is then updated."""
+        :func:`_buffer_parameters`), which is then updated."""
         positions, normals = _surface_at_vertices(self, self.tessellation, self._weld)
         params["vertex_positions"] = dr.ravel(positions)
         params["vertex_normals"] = dr.ravel(normals)
@@ -444,7 +453,7 @@ class BezierShapeBase:
             return
         if self._weld is None:
             self._weld = _weld_sources(self.tessellation)
-        self._write_vertices(mi.traverse(self))
+        self._write_vertices(_buffer_parameters(self))
 
     # ---- Mitsuba object protocol ----
 
@@ -518,6 +527,49 @@ def _surface_at_vertices(shape, tessellation, weld):
     return dr.gather(mi.Point3f, S, positions), dr.gather(mi.Normal3f, mi.Normal3f(n), normals)
 
 
+#: The ``mi.Mesh`` buffers of a ``bezier`` shape, derived from its control points.
+_MESH_BUFFERS = frozenset(("vertex_positions", "vertex_normals", "vertex_texcoords", "faces",
+                           PATCH_ATTRIBUTE))
+
+
+class _ReadOnlyBuffersBase:
+    """A traversal callback (``mi.TraversalCallback``, made per variant by
+    :func:`_read_only_buffers`) that passes everything on to ``callback``, with the mesh
+    buffers of a ``bezier`` shape flagged read-only."""
+
+    def __init__(self, callback):
+        mi.TraversalCallback.__init__(self)
+        self._callback = callback
+
+    def put(self, name, value, flags, cpptype=None):
+        if isinstance(value, mi.Object):
+            self._callback.put(name, value, flags)
+            return
+        if name in _MESH_BUFFERS:
+            flags = flags | mi.ParamFlags.ReadOnly
+        self._callback.put(name, value, flags, cpptype)
+
+    def put_value(self, name, value, flags, cpptype):
+        self.put(name, value, flags, cpptype)
+
+    def put_object(self, name, obj, flags):
+        self._callback.put(name, obj, flags)
+
+
+def _read_only_buffers(callback):
+    """``callback`` wrapped in a :class:`_ReadOnlyBuffersBase` of the current variant."""
+    return variant_class("ReadOnlyBuffers", _ReadOnlyBuffersBase, "TraversalCallback")(callback)
+
+
+def _buffer_parameters(mesh):
+    """``mi.traverse(mesh)`` with the mesh buffers writable (for the shape's own writes)."""
+    mesh._writing_buffers = True
+    try:
+        return mi.traverse(mesh)
+    finally:
+        mesh._writing_buffers = False
+
+
 def fill_mesh_buffers(mesh, tessellation, attributes=None) -> None:
     """Copy a :class:`~mi_bezier.mesh.tessellation.Tessellation` into the buffers of a
     ``mi.Mesh`` (Dr.Jit maps the numpy arrays; one ``parameters_changed``).
@@ -528,7 +580,7 @@ def fill_mesh_buffers(mesh, tessellation, attributes=None) -> None:
     Args:
         attributes: ``{name: values}`` of mesh attributes (added before) to set as well.
     """
-    params = mi.traverse(mesh)
+    params = _buffer_parameters(mesh)
     for key, values in (("vertex_positions", tessellation.positions),
                         ("faces", tessellation.faces),
                         ("vertex_normals", tessellation.normals),

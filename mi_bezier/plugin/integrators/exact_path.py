@@ -18,7 +18,8 @@ class ExactPathIntegratorBase:
 
      * - max_depth
        - |int|
-       - Longest path depth (-1: unbounded; 1: only directly visible emitters). (Default: -1)
+       - Longest path depth (-1: unbounded; 0: nothing, not even emitters; 1: only directly
+         visible emitters). (Default: -1)
      * - rr_depth
        - |int|
        - Depth from which Russian roulette may end paths. (Default: 5)
@@ -49,6 +50,9 @@ class ExactPathIntegratorBase:
 
     @dr.syntax
     def sample(self, scene, sampler, ray, medium=None, active=True):
+        if dr.hint(self.max_depth == 0, mode="scalar"):
+            # As Mitsuba's ``path``: no path at all, not even a directly visible emitter.
+            return mi.Spectrum(0.0), mi.Bool(False), []
         geometry = ExactGeometry.of(scene)
         bsdf_ctx = mi.BSDFContext()
 
