@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import mi_bezier  # noqa: F401  (first: selects libLLVM, registers the plugin)
+import drjit as dr
 import mitsuba as mi
 from mi_bezier import models
 from mi_bezier import load_bpt
@@ -27,11 +28,31 @@ def bezier_shapes(scene):
 
 
 def render_tiny(scene):
+    """Render ``scene`` tiny with its own integrator (finite, lit, of the film's size), and
+    check that its triangles are where its exact surfaces are: Mitsuba's ``aov`` (Embree on
+    the mesh) and ``exact_aov`` (the patches) see the same shape in nearly every pixel and
+    the same depth within the tessellation's tolerance (silhouette pixels may differ)."""
     image = np.array(mi.render(scene, seed=0))
     assert image.shape == (TINY["res_y"], TINY["res_x"], 3)
     assert np.all(np.isfinite(image))
     assert image.mean() > 0.02
+    seen = [np.array(mi.render(scene, seed=0, spp=1, integrator=mi.load_dict(
+        {"type": kind, "aovs": "s:shape_index,d:depth"}))) for kind in ("aov", "exact_aov")]
+    shape_mesh, shape_exact = seen[0][..., -2], seen[1][..., -2]
+    same = shape_mesh == shape_exact
+    assert same.mean() > 0.97, f"mesh and exact surfaces differ in {1 - same.mean():.1%}"
+    bezier = np.isin(shape_exact, [_shape_id(s) for s in bezier_shapes(scene)])
+    assert bezier.mean() > 0.05, "no Bézier shape in view: the check lost its power"
+    depth_mesh, depth_exact = seen[0][..., -1], seen[1][..., -1]
+    tolerance = max(s.world_max_error for s in bezier_shapes(scene))
+    close = np.abs(depth_mesh - depth_exact) <= 2 * tolerance + 1e-5 * np.abs(depth_exact)
+    assert close[same & bezier].mean() > 0.97
     return image
+
+
+def _shape_id(shape):
+    """The value Mitsuba's ``shape_index`` AOV gives for ``shape``."""
+    return float(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(shape))[0])
 
 
 def test01_showcase(variant_llvm_ad_rgb):
