@@ -14,14 +14,13 @@ corner of every node is exact and can be compared and hashed without rounding.
 
 from __future__ import annotations
 
-import functools
-import threading
 from dataclasses import dataclass, field
 
 import drjit as dr
 import numpy as np
 
 from . import patches
+from .jit import frozen
 from .patch import split_curve
 
 #: Parameter rectangles are integers in ``[0, 2**UV_BITS]``.
@@ -415,24 +414,8 @@ def _numpy(values):
 
 
 # ---- Frozen kernels of subdivide_leaves (traced once, replayed for every batch) ----
-
-def frozen(function):
-    """``function`` as a :func:`drjit.freeze` kernel on the main thread: traced once, then
-    replayed, which saves the tracing of every batch. Elsewhere it is traced as usual (and
-    its results evaluated): Mitsuba's parallel loader builds several shapes at once, each on
-    a thread of its own, and one frozen function must not record or replay on two threads
-    at the same time."""
-    replay = dr.freeze(function)
-
-    @functools.wraps(function)
-    def call(*args):
-        if threading.current_thread() is threading.main_thread():
-            return replay(*args)
-        result = function(*args)
-        dr.eval(result)
-        return result
-    return call
-
+# Made by :func:`~mi_bezier.core.jit.frozen`: recorded and replayed on the main thread only
+# (several shapes may be built at once, each on a thread of its own), traced elsewhere.
 
 @frozen
 def _measure(P):
@@ -568,7 +551,8 @@ def measure_leaves(control_points, leaves: Leaves, with_bounds: bool = False):
     return tuple(fields) if with_bounds else fields[0]
 
 
-@frozen
+# One recording per number of levels and kind of measure: at most 2 (MAX_DEPTH + 1).
+@frozen(limit=2 * (MAX_DEPTH + 1))
 def _descend_and_measure(P, U, V, depth, levels, with_bounds):
     """Split each lane's patch down to its leaf ``(U, V, depth)``, then measure it."""
     for level in range(levels):

@@ -58,12 +58,12 @@ intersection.
 from __future__ import annotations
 
 import importlib
-import threading
 from dataclasses import dataclass
 
 import drjit as dr
 import numpy as np
 
+from ..core import jit
 from ..core import patch as patch_math
 from ..core.subdivision import aligned_empty
 from .build import (NEWTON_FLATNESS, DEVICE_ARRAYS, EMPTY, LEAF_BIT, LEAF_MASK,
@@ -357,8 +357,7 @@ def trace_evaluated(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats
     Args and returns: as :func:`trace`, and
         reorder: whether rays may be reordered for the traversal (the answers do not change).
     """
-    if dr.flag(dr.JitFlag.SymbolicScope) or threading.current_thread() is not \
-            threading.main_thread():
+    if not jit.may_evaluate():
         return trace(B, o, d, maxt, active, any_hit, stats)
     # Inputs of one width, in Dr.Jit's own memory: literals among them (a default ``maxt``,
     # an ``active`` of True) and arrays mapped from numpy (whose alignment changes the
@@ -430,7 +429,7 @@ def _recorder(layout, any_hit, with_stats):
             result = trace(Buffers.from_layout(layout, arrays), o, d, maxt, active, any_hit,
                            counts)
             return result, counts
-        replay = dr.freeze(body, limit=RECORDINGS_PER_KEY, warn_after=4 * RECORDINGS_PER_KEY)
+        replay = jit.frozen(body, limit=RECORDINGS_PER_KEY, warn_after=4 * RECORDINGS_PER_KEY)
         while len(_recorders) >= REPLAY_RECORDINGS:
             _recorders.pop(next(iter(_recorders)))
     _recorders[key] = replay                 # the most recently used last

@@ -9,8 +9,6 @@ backend, :mod:`mi_bezier.exact`, built on first use).
 
 from __future__ import annotations
 
-import threading
-
 import drjit as dr
 import numpy as np
 
@@ -19,6 +17,7 @@ import mitsuba as mi
 from .. import _llvm
 from ..core import patch as patch_math
 from ..core import patches
+from ..core.jit import run_apart
 from ..formats import load_patches, reader_for
 from ..formats.bpt import parse_bpt
 from ..exact import ExactIntersector
@@ -138,7 +137,7 @@ class BezierShapeBase:
         bounds = self._checked_bounds(source)
         if max_error is None:
             max_error = default_max_error_of_bounds(*bounds)
-        mesh = build_apart(lambda: tessellate(source, max_error))
+        mesh = run_apart(lambda: tessellate(source, max_error))
         del source
         if mesh.faces.shape[0] == 0:
             raise ValueError(f"{self._source_name}: the patches have no area (each is a point "
@@ -288,7 +287,7 @@ class BezierShapeBase:
         if self._exact is None:
             # The float64 world copy is read on the build's thread too: reading the
             # parameter is not permitted inside a symbolic loop of the calling thread.
-            self._exact = build_apart(lambda: ExactIntersector(self.control_points_world))
+            self._exact = run_apart(lambda: ExactIntersector(self.control_points_world))
         return self._exact
 
     def world_control_points(self, patch_index, active=True):
@@ -402,7 +401,7 @@ class BezierShapeBase:
         if max_error is not None and not max_error > 0.0:
             raise ValueError(f"{self._where}: max_error must be positive, got {max_error}")
         source = self.patch_source()
-        mesh = build_apart(lambda: tessellate(source, max_error, screen=screen))
+        mesh = run_apart(lambda: tessellate(source, max_error, screen=screen))
         self._install(mesh)
         self.retessellations += 1
 
@@ -438,8 +437,11 @@ class BezierShapeBase:
         self._exact = None  # rebuilt at the next exact query
         self._set_normal_scale()
         self.generation += 1
-        if self.auto_retessellate and not _tessellation.bound_holds(self.tessellation,
-                                                                    self.patch_source()):
+        # The bound is re-checked by frozen kernels: under the same rule as every build (an
+        # update may come from a symbolic region or another thread).
+        source = self.patch_source()
+        if self.auto_retessellate and not run_apart(
+                lambda: _tessellation.bound_holds(self.tessellation, source)):
             self.retessellate()
             return
         if self._weld is None:
@@ -455,36 +457,6 @@ class BezierShapeBase:
         return (f"BezierShape[patches={self.patch_count}, "
                 f"triangles={tessellation.faces.shape[0]}, "
                 f"max_error={tessellation.max_error:.3g}]")
-
-
-def build_apart(build):
-    """Run ``build()`` on a thread of its own and return its result.
-
-    Mitsuba's parallel scene loader constructs shapes inside tasks of Dr.Jit's thread pool.
-    Launching Dr.Jit kernels from there crashed (a segmentation fault in ``dr.eval``,
-    reproduced with 16 shapes in one scene), and serialising the builds with a lock
-    deadlocked the pool; a separate thread launches its kernels like any other client. The
-    same holds for a build requested while a symbolic loop is being recorded (an
-    integrator's first exact query): Dr.Jit records per thread, so the build's kernels run
-    at once on their own thread instead of entering the recording.
-    """
-    if threading.current_thread() is threading.main_thread() and \
-            not dr.flag(dr.JitFlag.SymbolicScope):
-        return build()
-    result = {}
-
-    def run():
-        try:
-            result["value"] = build()
-        except BaseException as e:  # re-raised in the caller's thread
-            result["error"] = e
-
-    worker = threading.Thread(target=run, name="mi_bezier-build")
-    worker.start()
-    worker.join()
-    if "error" in result:
-        raise result["error"]
-    return result["value"]
 
 
 def _tensor(control_points):

@@ -14,12 +14,13 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from ...core.jit import run_apart
 from ...core.patch import normal_scale
 from ...core.patches import flat_buffer as patches_buffer, gather as gather_points
 from ...exact import ExactIntersector
 from ...exact.kernel import STATISTICS
 from .. import records
-from ..shape import build_apart, is_bezier
+from ..shape import is_bezier
 from .emitters import BezierEmitters
 
 class ExactGeometry:
@@ -69,7 +70,7 @@ class ExactGeometry:
             self.exact = self.beziers[0].exact_intersector()
         elif self.beziers:
             world = np.concatenate([s.control_points_world for s in self.beziers])
-            self.exact = build_apart(lambda: ExactIntersector(world))
+            self.exact = run_apart(lambda: ExactIntersector(world))
             self.patches = ScenePatches(self.beziers, self.patch_offsets, world)
         if self.exact is not None:
             self.exact.prepare(dr.backend_v(mi.Float))  # upload before any tracing

@@ -1,0 +1,173 @@
+"""Runtime safety (:mod:`mi_bezier.core.jit`): frozen kernels against Python's garbage
+collector, shapes and scenes freed without it, bounded caches, one rule for where kernels
+run, and scenes loaded in parallel without a deadlock."""
+
+import ast
+import gc
+import os
+import subprocess
+import sys
+import threading
+import weakref
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import drjit as dr
+import numpy as np
+import pytest
+
+import mi_bezier
+import mitsuba as mi
+from mi_bezier.core import jit, subdivision
+from mi_bezier.mesh import tessellation
+
+ROOT = Path(__file__).resolve().parents[1]
+MODELS = ROOT / "scenes" / "models"
+#: The unit square in z = 0 as one bilinear patch: S(u, v) = (u, v, 0).
+SQUARE = "1  1 1  0 0 0  0 1 0  1 0 0  1 1 0"
+
+
+def run_python(code, *args, timeout=120):
+    """Run ``code`` in a fresh interpreter with this checkout first on the path."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + [p for p in [env.get("PYTHONPATH")] if p])
+    return subprocess.run([sys.executable, "-c", code, *map(str, args)], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture
+def collector_off():
+    """Python's cyclic collector disabled for the test (what is freed is then freed by
+    reference counting alone)."""
+    was = gc.isenabled()
+    gc.collect()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
+# ---- The collector inside a recording (issue 25) ----
+
+COLLECTION_IN_RECORDING = """
+import gc, sys
+import numpy as np
+import mi_bezier
+import mitsuba as mi
+import drjit as dr
+from mi_bezier.core import subdivision
+from mi_bezier.exact import kernel
+
+mi.set_variant("llvm_ad_rgb")
+kind, square = sys.argv[1], sys.argv[2]
+# What only the collector can free once it is garbage: arrays whose release enqueues a host
+# function (a dropped shape's buffers, numpy memory that Dr.Jit maps without a copy).
+if kind == "exact":
+    doomed = [mi.load_dict({"type": "bezier", "bpt": square})]
+    doomed[0].exact_intersector()
+    module, name = kernel, "trace"           # the body of the recorded exact query
+else:
+    doomed = [mi.TensorXf(np.zeros((1, 4, 4, 3), np.float32))]
+    module, name = subdivision, "leaf_error"  # called by the subdivision's frozen kernels
+original = getattr(module, name)
+
+
+class Cycle:
+    pass
+
+
+def dropping(*args, **kwargs):
+    # Runs while the first call records: the doomed arrays become cyclic garbage here.
+    if doomed:
+        cycle = Cycle()
+        cycle.self, cycle.payload = cycle, doomed.pop()
+        del cycle
+        print("dropped while recording", flush=True)
+    return original(*args, **kwargs)
+
+
+setattr(module, name, dropping)
+gc.set_threshold(1)        # a collection at nearly every allocation
+if kind == "exact":
+    shape = mi.load_dict({"type": "bezier", "bpt": square})
+    rng = np.random.default_rng(1)
+    x, y = rng.uniform(0.05, 0.95, (2, 1000)).astype(np.float32)
+    ray = mi.Ray3f(mi.Point3f(x, y, 1.0), mi.Vector3f(0, 0, -1))
+    pi = shape.ray_intersect_preliminary(ray)
+    dr.eval(pi)
+    error = max(np.abs(pi.t.numpy() - 1.0).max(), np.abs(pi.prim_uv.numpy()[0] - x).max(),
+                np.abs(pi.prim_uv.numpy()[1] - y).max())
+    print("hits", dr.count(pi.is_valid())[0], "error", error)
+else:
+    # z = u v over the unit square, as a bicubic patch (a bilinear surface, degree-raised).
+    i, j = np.meshgrid(np.arange(4) / 3, np.arange(4) / 3, indexing="ij")
+    P = np.stack([i, j, i * j], axis=-1)[None]
+    mesh = mi_bezier.tessellate(P, 1e-4)
+    p = mesh.positions.astype(np.float64)
+    print("hits", mesh.faces.shape[0], "error", np.abs(p[:, 2] - p[:, 0] * p[:, 1]).max())
+"""
+
+
+@pytest.mark.parametrize("kind", ["exact", "subdivision"])
+def test01_collection_inside_a_recording(kind):
+    """Cyclic garbage holding Dr.Jit arrays, made unreachable while a frozen kernel records
+    and collected by the next allocation, aborted the process ("RecordThreadState::
+    enqueue_host_func(): this function cannot be recorded!"). The collector now waits."""
+    result = run_python(COLLECTION_IN_RECORDING, kind, SQUARE)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "dropped while recording" in result.stdout, result.stdout
+    words = result.stdout.split()
+    hits, error = int(words[words.index("hits") + 1]), float(words[words.index("error") + 1])
+    assert hits == 1000 if kind == "exact" else hits > 0
+    assert error < 1e-5
+
+
+def test02_every_frozen_kernel_goes_through_the_rule():
+    """One mechanism: ``drjit.freeze`` is called in :mod:`mi_bezier.core.jit` only, and the
+    thread / symbolic-scope rule is written there only."""
+    offenders = []
+    for path in sorted((ROOT / "mi_bezier").rglob("*.py")):
+        if path.name == "jit.py" and path.parent.name == "core":
+            continue
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Attribute) and node.attr in ("freeze", "main_thread",
+                                                                  "SymbolicScope"):
+                offenders.append(f"{path.relative_to(ROOT)}:{node.lineno} uses {node.attr}")
+    assert not offenders, "\n".join(offenders)
+
+
+def test03_frozen_kernels_keep_a_bounded_number_of_recordings(variant_llvm_ad_rgb):
+    """Inputs of a new layout make Dr.Jit record again; no more than ``limit`` recordings
+    are kept."""
+    f = jit.frozen(lambda *xs: sum(xs[1:], xs[0]) + 1, limit=3, warn_after=100)
+    for n in range(1, 8):            # seven layouts: 1 to 7 arguments
+        result = f(*[dr.arange(mi.Float, 4) for _ in range(n)])
+        np.testing.assert_array_equal(result.numpy(), n * np.arange(4) + 1)
+    assert f.frozen.n_recordings == 7
+    assert f.frozen.n_cached_recordings == 3
+
+
+def test04_the_rule(variant_llvm_ad_rgb):
+    """Kernels run, and frozen ones record, on the main thread outside symbolic code only;
+    elsewhere a frozen kernel is traced and :func:`~mi_bezier.core.jit.run_apart` moves a
+    build to a thread of its own."""
+    assert jit.may_evaluate()
+    seen = {}
+    worker = threading.Thread(target=lambda: seen.update(thread=jit.may_evaluate()))
+    worker.start()
+    worker.join()
+    assert seen == {"thread": False}
+
+    square = mi_bezier.parse_bpt(SQUARE)
+    built = []
+
+    def body(i):
+        seen["loop"] = jit.may_evaluate()
+        # A build from inside a symbolic loop: it evaluates, so it runs apart.
+        built.append(jit.run_apart(lambda: mi_bezier.tessellate(square, 1e-3)))
+        return (i + 1,)
+    dr.while_loop((mi.UInt32(0, 0),), lambda i: i < 1, body, mode="symbolic")
+    assert seen["loop"] is False and built[0].faces.shape[0] >= 2
+    np.testing.assert_allclose(built[0].positions[:, 2], 0.0)
