@@ -171,3 +171,66 @@ def test04_the_rule(variant_llvm_ad_rgb):
     dr.while_loop((mi.UInt32(0, 0),), lambda i: i < 1, body, mode="symbolic")
     assert seen["loop"] is False and built[0].faces.shape[0] >= 2
     np.testing.assert_allclose(built[0].positions[:, 2], 0.0)
+
+
+# ---- Shapes freed without the collector (issue 25) ----
+
+def test05_a_dropped_shape_is_freed_at_once(variant_llvm_ad_rgb, collector_off):
+    """A loaded and queried shape is freed by its last reference (nothing but the collector
+    could free a shape in a reference cycle, and the collector may run inside a recording)."""
+    shape = mi.load_dict({"type": "bezier", "filename": str(MODELS / "vase.bpt")})
+    ray = mi.Ray3f(mi.Point3f(0, 0, 5), mi.Vector3f(0, 0, -1))
+    dr.eval(shape.ray_intersect(ray), shape.ray_test(ray))
+    alive = weakref.ref(shape)
+    del shape
+    assert alive() is None
+
+
+@pytest.fixture
+def small_level_limit(monkeypatch):
+    """Subdivision levels refused beyond 2**18 sub-patches: a tolerance that is too small
+    for a model then fails in milliseconds, not seconds."""
+    monkeypatch.setattr(subdivision, "MAX_LEVEL_NODES", 1 << 18)
+
+
+def test06_a_shape_whose_build_failed_on_a_thread_is_freed(variant_llvm_ad_rgb,
+                                                          collector_off, small_level_limit):
+    """A build that fails off the main thread (here a retessellation asked for a tolerance
+    far too small) raises its error in the caller's thread. The waiting frame kept that
+    error, whose traceback holds the frame, so every object of the failed build's frames
+    (the shape among them) sat in a reference cycle."""
+    shape = mi.load_dict({"type": "bezier", "filename": str(MODELS / "vase.bpt")})
+    errors = []
+
+    def retessellate():
+        try:
+            shape.retessellate(max_error=1e-9)
+        except ValueError as e:
+            errors.append(str(e))
+    worker = threading.Thread(target=retessellate)
+    worker.start()
+    worker.join()
+    assert errors and "far too small" in errors[0]
+    alive = weakref.ref(shape)
+    del shape, worker
+    assert alive() is None
+
+
+def test07_a_load_refused_on_the_loaders_threads_leaves_no_garbage(
+        variant_llvm_ad_rgb, collector_off, small_level_limit, tmp_path):
+    """The same cycle when the parallel loader refuses a shape whose tessellation fails: the
+    half-built shape stayed until a collection."""
+    cls = mi_bezier.plugin.shape.shape_class()
+
+    def shapes():
+        return sum(isinstance(o, cls) for o in gc.get_objects())
+    before = shapes()
+    model = str(MODELS / "vase.bpt")
+    xml = ('<scene version="3.0.0">'
+           f'<shape type="bezier"><string name="filename" value="{model}"/></shape>'
+           f'<shape type="bezier"><string name="filename" value="{model}"/>'
+           '<float name="max_error" value="1e-9"/></shape></scene>')
+    (tmp_path / "scene.xml").write_text(xml)
+    with pytest.raises(Exception, match="far too small"):
+        mi.load_file(str(tmp_path / "scene.xml"))
+    assert shapes() == before

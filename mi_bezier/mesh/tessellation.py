@@ -295,12 +295,21 @@ class _InlineExecutor:
 
     @staticmethod
     def submit(function, *args):
-        future = Future()
         try:
-            future.set_result(function(*args))
+            value = function(*args)
         except Exception as e:  # raised again by result(), as from a pool
-            future.set_exception(e)
+            return _failed(e)
+        future = Future()
+        future.set_result(value)
         return future
+
+
+def _failed(error):
+    """A future holding ``error``, made outside the frame that caught it: the error's
+    traceback holds that frame, which must not hold the future (a reference cycle)."""
+    future = Future()
+    future.set_exception(error)
+    return future
 
 
 class _Assembly:
