@@ -219,6 +219,7 @@ def test09_one_exact_query_for_several_shapes(variant_llvm_ad_rgb):
         "high": {"type": "bezier", "control_points": flat_patch(2.0, -0.5, 0.0)}})
     geometry = ExactGeometry.of(scene)
     assert geometry.exact.tree.hierarchy.patch_index.max() == 2   # the three patches, one tree
+    assert ExactGeometry.of(scene).exact is geometry.exact         # built once for the shapes
     integrator = mi.load_dict({"type": "exact_aov",
                                "aovs": "p:position,s:shape_index,n:exact_nodes,l:exact_leaves"})
     assert integrator.aov_names() == ["p.X", "p.Y", "p.Z", "s.I", "n.I", "l.I"]
@@ -237,6 +238,6 @@ def test09_one_exact_query_for_several_shapes(variant_llvm_ad_rgb):
     params = mi.traverse(scene)
     params["low.control_points"] = flat_patch(0.5)
     params.update()
-    assert ExactGeometry.of(scene) is not geometry
+    assert ExactGeometry.of(scene).exact is not geometry.exact
     image = np.array(mi.render(scene, integrator=integrator, spp=1))
     assert np.allclose(image[..., 2][image[..., 0] > 0.05], 0.5, atol=1e-5)

@@ -234,3 +234,51 @@ def test07_a_load_refused_on_the_loaders_threads_leaves_no_garbage(
     with pytest.raises(Exception, match="far too small"):
         mi.load_file(str(tmp_path / "scene.xml"))
     assert shapes() == before
+
+
+# ---- Bounded caches (issue 24) ----
+
+def scene_dict(*shapes):
+    camera = {"type": "perspective", "to_world": mi.ScalarTransform4f().look_at(
+        origin=[0, -4, 2], target=[0, 0, 0.5], up=[0, 0, 1]),
+        "film": {"type": "hdrfilm", "width": 8, "height": 8}}
+    return {"type": "scene", "sensor": camera, "light": {"type": "constant"},
+            "floor": {"type": "rectangle"}, **dict(shapes)}
+
+
+def test08_a_rendered_scene_is_freed_when_dropped(variant_llvm_ad_rgb, collector_off):
+    """The exact integrators' geometry cache held the last two rendered scenes; it now holds
+    none, and what it caches for a scene's shapes goes with them."""
+    from mi_bezier.plugin.integrators.geometry import _Structure
+    scene = mi.load_dict(scene_dict(
+        ("a", {"type": "bezier", "filename": str(MODELS / "vase.bpt")}),
+        ("b", {"type": "bezier", "bpt": SQUARE, "emitter": {"type": "area"}})))
+    integrator = mi.load_dict({"type": "exact_path", "max_depth": 3})
+    first = np.array(mi.render(scene, integrator=integrator, spp=1))
+    assert len(_Structure._entries) == 1
+    (entry,) = _Structure._entries.values()
+    # Rendered again: the cached structure serves (same image, same exact tree).
+    second = np.array(mi.render(scene, integrator=integrator, spp=1))
+    np.testing.assert_array_equal(first, second)
+    assert list(_Structure._entries.values()) == [entry]
+    alive = [weakref.ref(s) for s in scene.shapes() if mi_bezier.plugin.shape.is_bezier(s)]
+    del scene, entry
+    assert [a() for a in alive] == [None, None]
+    assert not _Structure._entries
+
+
+def test09_deep_grid_templates_are_not_kept():
+    """Uniform-patch templates are kept up to ``CACHED_TEMPLATE_DEPTH`` (a template grows
+    fourfold a level; depth 12 is 512 MiB); deeper ones are rebuilt, and equal."""
+    depth = tessellation.CACHED_TEMPLATE_DEPTH
+    assert tessellation._grid_template(depth) is tessellation._grid_template(depth)
+    deeper = tessellation._grid_template(depth + 1)
+    again = tessellation._grid_template(depth + 1)
+    assert deeper is not again
+    for a, b in zip(deeper, again):
+        np.testing.assert_array_equal(a, b)
+    faces, U, V = deeper
+    cells = 1 << (depth + 1)
+    assert faces.shape == (2 * cells * cells, 3) and U.size == (cells + 1) ** 2
+    size = sum(sum(a.nbytes for a in tessellation._grid_template(d)) for d in range(depth + 1))
+    assert size < 3 << 20

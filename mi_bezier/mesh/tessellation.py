@@ -481,11 +481,23 @@ def _uniform_topology(patch, depth):
     return (faces,) + tuple(np.concatenate(part or empty) for part in (face_patch, vp, U, V))
 
 
-@functools.lru_cache(maxsize=None)
+#: Deepest uniform-patch template kept between calls: those of depths 0 to 8 take 2.7 MiB
+#: together. A template grows fourfold per level (512 MiB at depth 12), and a deeper one is
+#: rebuilt at each use, which costs little beside stamping out its triangles per patch.
+CACHED_TEMPLATE_DEPTH = 8
+
+
 def _grid_template(depth):
     """The triangles and vertices of one uniform patch at ``depth``: ``(faces, U, V)``, faces
     ``(2 · 4**depth, 3)`` uint32 (leaf ``(i, j)``: ``(c00, c10, c11)`` and ``(c00, c11,
-    c01)``), the vertices' int32 parameters in ``(v, u)`` order (read-only, cached)."""
+    c01)``), the vertices' int32 parameters in ``(v, u)`` order (read-only; cached up to
+    :data:`CACHED_TEMPLATE_DEPTH`)."""
+    if depth <= CACHED_TEMPLATE_DEPTH:
+        return _cached_grid_template(depth)
+    return _build_grid_template(depth)
+
+
+def _build_grid_template(depth):
     cells, side = 1 << depth, (1 << depth) + 1
     j, i = np.divmod(np.arange(cells * cells, dtype=np.int64), cells)
     c00 = j * side + i
@@ -499,6 +511,10 @@ def _grid_template(depth):
     for array in out:
         array.flags.writeable = False
     return out
+
+
+_cached_grid_template = functools.lru_cache(maxsize=CACHED_TEMPLATE_DEPTH + 1)(
+    _build_grid_template)
 
 
 def _adaptive_topology(p, uv_min, leaf_depth, grid_depth, bp, bU, bV):

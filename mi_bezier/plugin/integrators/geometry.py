@@ -10,6 +10,9 @@ bounce that is two traversals, whatever the number of Bézier shapes, shadow ray
 
 from __future__ import annotations
 
+import functools
+import weakref
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -23,55 +26,51 @@ from .. import records
 from ..shape import is_bezier
 from .emitters import BezierEmitters
 
+#: The exact geometries of the renders in progress (see :func:`base_render`).
+_rendering = []
+
+
 class ExactGeometry:
     """The surfaces of a scene, with every ``bezier`` shape intersected exactly.
+
+    Made per render (:func:`base_render` keeps the render's own for its ``sample`` calls):
+    it holds the scene, and nothing outlives the render that could keep a dropped scene
+    alive. What is costly to make, the scene of the other shapes and the exact structure
+    over the patches of several Bézier shapes, is cached per scene content
+    (:class:`_Structure`), keyed weakly by the scene's Bézier shapes.
 
     Args:
         scene: the ``mi.Scene`` to render.
     """
 
-    #: The geometries of the most recently rendered scenes (``mi.Scene`` takes no weak
-    #: references, so the cache is bounded instead: it keeps these scenes alive).
-    _recent = []
-    CACHE_SIZE = 2
-
     @classmethod
     def of(cls, scene) -> "ExactGeometry":
-        """The exact geometry of ``scene``, cached for the last :data:`CACHE_SIZE` scenes."""
-        for entry in cls._recent:
+        """The exact geometry of ``scene``: that of a render of it in progress, else a new one
+        (with the cached structure of its shapes)."""
+        for entry in reversed(_rendering):
             if entry.scene is scene and entry.generations == entry._generations():
                 return entry
-        entry = cls(scene)
-        cls._recent = [entry] + cls._recent[:cls.CACHE_SIZE - 1]
-        return entry
+        return cls(scene)
 
     def __init__(self, scene):
         self.scene = scene
         self.beziers = [s for s in scene.shapes() if is_bezier(s)]
-        others = [s for s in scene.shapes() if not is_bezier(s)]
-        # Keyed by their own ids: load_dict gives each shape object its key as id.
-        keys = [s.id() or f"shape_{k}" for k, s in enumerate(others)]
-        if len(set(keys)) != len(keys):
-            keys = [f"shape_{k}" for k in range(len(others))]
-        self.others = mi.load_dict({"type": "scene", **dict(zip(keys, others))})
         #: Emitter sampling, on the exact surface of the area emitters of Bézier shapes.
         self.emitters = BezierEmitters(scene, self.beziers)
         #: The control-point versions the exact structure was built from.
         self.generations = self._generations()
-        counts = [s.patch_count for s in self.beziers]
+        structure = _Structure.of(scene, self.beziers, self.generations)
+        #: The scene's other shapes, in a scene of their own (the scene itself where it has no
+        #: Bézier shape).
+        self.others = structure.others if structure is not None else scene
         #: Patches of Bézier shape ``k`` are ``patch_offsets[k]:patch_offsets[k + 1]`` of
         #: :attr:`exact`.
-        self.patch_offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self.patch_offsets = structure.patch_offsets if structure is not None \
+            else np.zeros(1, np.int64)
         #: One exact intersector over the patches of every Bézier shape (``None`` if none).
-        self.exact = None
+        self.exact = structure.exact if structure is not None else None
         #: The patches of all Bézier shapes as one record source (several shapes only).
-        self.patches = None
-        if len(self.beziers) == 1:
-            self.exact = self.beziers[0].exact_intersector()
-        elif self.beziers:
-            world = np.concatenate([s.control_points_world for s in self.beziers])
-            self.exact = run_apart(lambda: ExactIntersector(world))
-            self.patches = ScenePatches(self.beziers, self.patch_offsets, world)
+        self.patches = structure.patches if structure is not None else None
         if self.exact is not None:
             self.exact.prepare(dr.backend_v(mi.Float))  # upload before any tracing
 
@@ -118,6 +117,68 @@ class ExactGeometry:
         if self.exact is not None:
             hit |= mi.Bool(self.exact.test(ray, active & ~hit, evaluate=False))
         return hit
+
+
+class _Structure:
+    """What :class:`ExactGeometry` caches for a scene's shapes: the other shapes' scene and
+    the exact structure over its Bézier shapes, for one version of their control points.
+
+    Entries hold no reference to the scene, and only weak ones to its Bézier shapes: when
+    one of them is freed (a dropped scene frees its shapes), its entries go at once, with the
+    other shapes they hold. At most :data:`CACHE_SIZE` entries are kept besides (the least
+    recently used is dropped), for shapes that outlive their scene.
+    """
+
+    #: Entries kept, most recently used last, by :meth:`key`.
+    _entries = {}
+    CACHE_SIZE = 4
+
+    @classmethod
+    def of(cls, scene, beziers, generations):
+        """The entry of ``scene``'s shapes at ``generations``, made if needed (``None`` for a
+        scene without Bézier shapes, where nothing needs caching)."""
+        if not beziers:
+            return None
+        others = [s for s in scene.shapes() if not is_bezier(s)]
+        key = cls.key(beziers, others)
+        entry = cls._entries.pop(key, None)
+        if entry is None or entry.generations != generations:
+            entry = cls(key, beziers, others, generations)
+        while len(cls._entries) >= cls.CACHE_SIZE:
+            cls._entries.pop(next(iter(cls._entries)))
+        cls._entries[key] = entry
+        return entry
+
+    @staticmethod
+    def key(beziers, others):
+        # Identities stay unique while an entry lives: it holds the other shapes (their
+        # Python objects, which nanobind returns for as long as they live) and goes when a
+        # Bézier shape is freed.
+        return tuple(id(s) for s in beziers), tuple(id(s) for s in others)
+
+    def __init__(self, key, beziers, others, generations):
+        self.generations = generations
+        self._shapes = others
+        self._watch = [weakref.ref(s, functools.partial(_Structure._forget, key))
+                       for s in beziers]
+        # Keyed by their own ids: load_dict gives each shape object its key as id.
+        keys = [s.id() or f"shape_{k}" for k, s in enumerate(others)]
+        if len(set(keys)) != len(keys):
+            keys = [f"shape_{k}" for k in range(len(others))]
+        self.others = mi.load_dict({"type": "scene", **dict(zip(keys, others))})
+        counts = [s.patch_count for s in beziers]
+        self.patch_offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self.patches = None
+        if len(beziers) == 1:
+            self.exact = beziers[0].exact_intersector()
+        else:
+            world = np.concatenate([s.control_points_world for s in beziers])
+            self.exact = run_apart(lambda: ExactIntersector(world))
+            self.patches = ScenePatches(beziers, self.patch_offsets, world)
+
+    @classmethod
+    def _forget(cls, key, _):
+        cls._entries.pop(key, None)
 
 
 class ScenePatches:
@@ -171,13 +232,15 @@ def base_render(integrator, scene, sensor, seed, spp, develop, evaluate):
     if getattr(integrator, "_in_base_render", False):
         return mi.SamplingIntegrator.render(integrator, scene, sensor, seed, spp, develop,
                                             evaluate)
-    ExactGeometry.of(scene)
+    geometry = ExactGeometry.of(scene)
+    _rendering.append(geometry)         # what ExactGeometry.of answers during the render
     integrator._in_base_render = True
     try:
         return mi.SamplingIntegrator.render(integrator, scene, sensor, seed, spp, develop,
                                             evaluate)
     finally:
         integrator._in_base_render = False
+        _rendering.remove(geometry)
 
 
 def mis_weight(pdf_a, pdf_b):
