@@ -282,3 +282,51 @@ def test09_deep_grid_templates_are_not_kept():
     assert faces.shape == (2 * cells * cells, 3) and U.size == (cells + 1) ** 2
     size = sum(sum(a.nbytes for a in tessellation._grid_template(d)) for d in range(depth + 1))
     assert size < 3 << 20
+
+
+# ---- Parallel scene loading (issue 21) ----
+
+LOAD = """
+import sys
+import mi_bezier
+import mitsuba as mi
+mi.set_variant("llvm_ad_rgb")
+scene = mi.load_file(sys.argv[1])
+print("shapes", len(scene.shapes()))
+"""
+
+
+def mixed_scene(folder):
+    """A scene of several USD, RIB and OBJ shapes (and one .bpt), coarse so it loads fast."""
+    shapes = []
+    for k, name in enumerate(["vase.usda", "bspline_torus.rib", "bottle.obj", "vase.usda",
+                              "bspline_torus.rib", "bottle.obj", "vase.usda", "torus.bpt"]):
+        shapes.append(f'<shape type="bezier"><string name="filename" value="{MODELS / name}"/>'
+                      f'<float name="max_error" value="0.01"/><transform name="to_world">'
+                      f'<translate x="{3 * k}"/></transform></shape>')
+    path = folder / "mixed.xml"
+    path.write_text('<scene version="3.0.0">' + "".join(shapes) + "</scene>")
+    return path, len(shapes)
+
+
+def test10_parallel_loads_do_not_hang(tmp_path):
+    """Loading ``scenes/formats.xml`` (USD, OBJ, RIB and .bpt shapes) hung in about one
+    process of six: the loader's threads build shapes at once, the first ``import pxr`` ran
+    in one of them, and OpenUSD's initialisers waited for the GIL while holding the loader
+    lock that a build thread holding the GIL needed. Thirty fresh processes, several at a
+    time, each bounded in time."""
+    mixed, count = mixed_scene(tmp_path)
+    runs = [(ROOT / "scenes" / "formats.xml", 7), (mixed, count)] * 15
+
+    def load(run):
+        scene, shapes = run
+        try:
+            result = run_python(LOAD, scene, timeout=60)
+        except subprocess.TimeoutExpired:
+            return f"{scene.name}: no answer within 60 s (a hang)"
+        if result.returncode != 0 or f"shapes {shapes}" not in result.stdout:
+            return f"{scene.name}: exit {result.returncode}: {result.stderr[-1500:]}"
+        return None
+    with ThreadPoolExecutor(4) as pool:
+        failures = [f for f in pool.map(load, runs) if f]
+    assert not failures, f"{len(failures)} of {len(runs)} loads failed:\n" + "\n".join(failures)

@@ -229,6 +229,22 @@ def _pxr():
     return SimpleNamespace(Sdf=Sdf, Usd=Usd, UsdGeom=UsdGeom, UsdUtils=UsdUtils, Vt=Vt)
 
 
+def import_openusd() -> bool:
+    """Import OpenUSD's modules now, where they are installed; returns whether they are.
+
+    Call it before scenes load. Mitsuba's loader builds shapes on several threads at once,
+    and a first ``import pxr`` there can deadlock the load: OpenUSD's libraries release and
+    retake the GIL in their static initialisers, that is while ``dlopen`` holds the C
+    library's loader lock, and a thread that holds the GIL meanwhile can need that lock (a
+    thread's first Dr.Jit calls register thread-local destructors, which takes it).
+    """
+    try:
+        _pxr()
+    except Exception:  # not installed, or broken: the reader reports it when a file needs it
+        return False
+    return True
+
+
 def _open(Usd, filename: str):
     if not os.path.isfile(filename):
         raise UsdError(f"{filename}: cannot read the file (no such file)")

@@ -20,6 +20,7 @@ from ..core import patches
 from ..core.jit import run_apart
 from ..formats import load_patches, reader_for
 from ..formats.bpt import parse_bpt
+from ..formats.usd import import_openusd
 from ..exact import ExactIntersector
 from ..mesh import tessellation as _tessellation
 from ..mesh.tessellation import default_max_error_of_bounds, tessellate
@@ -534,6 +535,9 @@ def register() -> None:
     # No LLVM check here: Mitsuba swallows exceptions of variant callbacks. The shape's
     # constructor checks, so loading a scene reports an unusable LLVM clearly.
     cls = shape_class()
+    # Before any scene loads: a first import of OpenUSD inside Mitsuba's parallel loader
+    # can deadlock it (see import_openusd).
+    import_openusd()
     mi.register_shape("bezier", lambda props: cls(props))
 
 
