@@ -186,7 +186,14 @@ def normal_scale(control_points) -> np.ndarray:
     for k in range(1, 16):
         np.minimum(lo, flat[:, k], out=lo)
         np.maximum(hi, flat[:, k], out=hi)
-    return np.linalg.norm(hi - lo, axis=1)
+    return box_diagonal(lo, hi)
+
+
+def box_diagonal(lo, hi) -> np.ndarray:
+    """The diagonals ``|hi - lo|`` of float64 boxes ``(..., 3)``, as ``sqrt((dx² + dy²) + dz²)``
+    (the operations of :func:`net_diagonal`, and numpy's ``norm`` over the last axis)."""
+    d = np.asarray(hi, dtype=np.float64) - lo
+    return np.sqrt((d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) + d[..., 2] * d[..., 2])
 
 
 def net_diagonal(P):

@@ -1,12 +1,12 @@
 """De Casteljau subdivision of bicubic patches into a quadtree of sub-patches.
 
-Each patch is split at ``u = v = 1/2`` into four sub-patches, level by level, until a leaf test
-accepts a sub-patch. All sub-patches of a level are processed by one vectorized Dr.Jit kernel
-(float64, on the LLVM backend when available): there is no Python loop over patches. The
-resulting :class:`Hierarchy` keeps every node — its patch, parameter rectangle, bounding box and
-children — so the exact backend can traverse it. The mesh backend needs the leaves only:
-:func:`subdivide_leaves` walks the same quadtree depth first in batches of bounded width and
-keeps a compact record of the leaves (:class:`Leaves`), so its memory follows the output.
+Each patch is split at ``u = v = 1/2`` into four sub-patches until a leaf test accepts a
+sub-patch. :func:`subdivide_leaves` walks the quadtree depth first in batches of bounded width,
+each batch measured by one vectorized Dr.Jit kernel (float64, on the LLVM backend when
+available; no Python loop over patches), and keeps a compact record of the leaves only
+(:class:`Leaves`), so its memory follows the output; both backends build on those leaves
+(:func:`measure_leaves` and :func:`child_net` reach a leaf's control points again by the same
+chain of splits).
 
 Parameter rectangles are stored as integers on a dyadic grid of ``2**UV_BITS`` steps, so every
 corner of every node is exact and can be compared and hashed without rounding.
@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import functools
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import drjit as dr
 import numpy as np
@@ -36,60 +36,10 @@ MAX_LEVEL_NODES = 1 << 24
 #: Narrower batches cost more per node (kernel launches, and kernels too narrow to use every
 #: thread: 1 << 14 took about 1.3x the time on 10^4 torus patches).
 BATCH_NODES = 1 << 16
-#: Leaves :func:`subdivide_leaves` aims at per run of patches (:attr:`Leaves.patch_offsets`).
+#: Leaves :func:`subdivide_leaves` aims at per run of patches (:attr:`Leaves.patch_offsets`),
+#: and the consumers of its runs (the tessellation, the exact build) at once: a run's working
+#: memory is a few hundred bytes a leaf.
 RUN_LEAVES = 1 << 18
-
-
-@dataclass
-class Hierarchy:
-    """The subdivision quadtree of a set of patches, all levels concatenated breadth first.
-
-    The roots (level 0) are the patches themselves, node ``k`` being patch ``k``. The four
-    children of an inner node are contiguous, starting at ``first_child``; child ``c = 2 s + t``
-    covers the ``s``-th half in ``u`` and the ``t``-th half in ``v``.
-
-    Attributes:
-        patch_index: ``(K,)`` int32, the patch each node belongs to.
-        depth: ``(K,)`` int32, the level of each node.
-        uv_min: ``(K, 2)`` int64, lower parameter corner ``(u0, v0)`` in units of ``1/UV_SCALE``;
-            the node's side is ``UV_SCALE >> depth``.
-        bbox_min, bbox_max: ``(K, 3)`` float64, bounding box of the node's control points
-            (by the convex-hull property it contains the sub-patch).
-        is_leaf: ``(K,)`` bool.
-        first_child: ``(K,)`` int64, index of the first child, ``-1`` for leaves.
-        error: ``(K,)`` float64, the leaf test's error measure of each node.
-        level_offsets: ``(L + 1,)`` int64, nodes of level ``d`` are
-            ``level_offsets[d]:level_offsets[d + 1]``.
-        control_points: ``(K, 4, 4, 3)`` float64 control points of every node when the
-            hierarchy was built with ``keep_control_points=True``, else ``None``.
-    """
-
-    patch_index: np.ndarray
-    depth: np.ndarray
-    uv_min: np.ndarray
-    bbox_min: np.ndarray
-    bbox_max: np.ndarray
-    is_leaf: np.ndarray
-    first_child: np.ndarray
-    error: np.ndarray
-    level_offsets: np.ndarray
-    control_points: np.ndarray | None = field(default=None, repr=False)
-
-    @property
-    def node_count(self) -> int:
-        return int(self.patch_index.shape[0])
-
-    @property
-    def leaves(self) -> np.ndarray:
-        """Indices of the leaf nodes."""
-        return np.flatnonzero(self.is_leaf)
-
-    def uv_rect(self, nodes=None) -> np.ndarray:
-        """Parameter rectangles ``(u0, v0, u1, v1)`` as float64, shape ``(len(nodes), 4)``."""
-        nodes = slice(None) if nodes is None else nodes
-        lo = self.uv_min[nodes]
-        size = (UV_SCALE >> self.depth[nodes].astype(np.int64))[:, None]
-        return np.concatenate([lo, lo + size], axis=1) / UV_SCALE
 
 
 def array_module():
@@ -99,65 +49,6 @@ def array_module():
     else:
         import drjit.cuda as backend
     return backend
-
-
-def subdivide(control_points, leaf_test, max_depth: int = MAX_DEPTH,
-              keep_control_points: bool = False) -> Hierarchy:
-    """Split patches by de Casteljau until ``leaf_test`` accepts every sub-patch.
-
-    Args:
-        control_points: ``(N, 4, 4, 3)`` array-like of float64 control points.
-        leaf_test: callable ``leaf_test(P, depth) -> (leaf, error)`` taking the 16 control points
-            ``P[4*i + j]`` of all sub-patches of one level (Dr.Jit ``Array3f64``, one lane per
-            sub-patch) and the level, returning a Dr.Jit mask and a float64 error measure.
-            Nodes at ``max_depth`` become leaves whatever it says.
-        max_depth: deepest level, at most :data:`MAX_DEPTH`.
-        keep_control_points: store every node's control points in the result.
-
-    Returns:
-        The :class:`Hierarchy` of all nodes.
-    """
-    backend = array_module()
-    Float, Array3, UInt32 = backend.Float64, backend.Array3f64, backend.UInt32
-    cp = patches.validate(control_points)
-    max_depth = min(int(max_depth), MAX_DEPTH)
-
-    flat = cp.reshape(-1, 16, 3)
-    P = [Array3(*(Float(flat[:, k, c]) for c in range(3))) for k in range(16)]
-    patch = np.arange(cp.shape[0], dtype=np.int64)
-    uv = np.zeros((cp.shape[0], 2), dtype=np.int64)
-
-    levels = []
-    depth = 0
-    while True:
-        leaf, error = leaf_test(P, depth)
-        leaf = leaf | (depth >= max_depth)
-        lo, hi = bounds(P)
-        dr.eval(leaf, error, lo, hi)
-        record = dict(patch_index=patch, uv_min=uv, is_leaf=leaf.numpy().astype(bool),
-                      error=error.numpy(), bbox_min=lo.numpy().T, bbox_max=hi.numpy().T)
-        if keep_control_points:
-            record["control_points"] = np.stack(
-                [p.numpy().T for p in P], axis=1).reshape(-1, 4, 4, 3)
-        record["depth"] = np.full(patch.shape[0], depth, dtype=np.int32)
-        levels.append(record)
-
-        inner = np.flatnonzero(~record["is_leaf"])
-        if inner.size == 0:
-            break
-        if 4 * inner.size > MAX_LEVEL_NODES:
-            raise ValueError(
-                f"subdivision level {depth + 1} would hold {4 * inner.size} sub-patches; the "
-                "requested tolerance is far too small for this model")
-        P = _split(P, UInt32(inner.astype(np.uint32)), backend)
-        half = UV_SCALE >> (depth + 1)
-        child = np.arange(4 * inner.size)
-        parent = inner[child >> 2]
-        patch = patch[parent]
-        uv = uv[parent] + half * np.stack([(child >> 1) & 1, child & 1], axis=1)
-        depth += 1
-
-    return _concatenate(levels)
 
 
 @dataclass
@@ -223,12 +114,10 @@ class Leaves:
 def subdivide_leaves(control_points, accept, with_bounds: bool = False,
                      max_depth: int = MAX_DEPTH, batch_nodes: int = BATCH_NODES,
                      run_leaves: int = RUN_LEAVES, on_leaves=None) -> Leaves:
-    """The leaves of the quadtree of :func:`subdivide` for a test on :func:`leaf_error`, found
-    with memory bounded by the batch width.
+    """The leaves of the quadtree of de Casteljau splits at ``u = v = 1/2`` under the test
+    ``accept(leaf_error(P), lo, hi, depth)``, found with memory bounded by the batch width.
 
-    The tree is the one :func:`subdivide` builds with the test
-    ``accept(leaf_error(P), lo, hi, depth)``: the same de Casteljau splits, in the same order,
-    so the same sub-patches bit for bit. It is walked depth first over runs of patches sized to
+    The quadtree is walked depth first over runs of patches sized to
     yield about ``run_leaves`` leaves each, in batches of at most ``batch_nodes`` sub-patches;
     a batch's children are measured in one kernel straight from their grandparents' control
     points (the parents' nets are made there too), and a level's nets are stored only where it
@@ -475,7 +364,7 @@ def _select_children(P, number):
 
 
 def _split_four(P):
-    """The four children ``c = 2 s + t`` of each node, in the arithmetic of :func:`_children`
+    """The four children ``c = 2 s + t`` of each node, in the arithmetic of :func:`child_net`
     (along ``u`` first, then ``v``)."""
     rows = [[None] * 16, [None] * 16]
     for j in range(4):
@@ -493,14 +382,6 @@ def _split_four(P):
                     out[t][4 * i + j] = halves[t][j]
         children += out
     return children
-
-
-def _children(P, inner):
-    """Control points of the four children of the nodes ``inner``, child ``4 k + c`` of
-    ``inner[k]`` (``c = 2 s + t``), unevaluated."""
-    UInt32 = type(inner)
-    child = dr.arange(UInt32, 4 * dr.width(inner))
-    return _child(P, dr.gather(UInt32, inner, child >> 2) * 4 + (child & 3))
 
 
 def _child(P, number):
@@ -586,35 +467,6 @@ def bounds(P):
     for p in P[1:]:
         lo, hi = dr.minimum(lo, p), dr.maximum(hi, p)
     return lo, hi
-
-
-def _split(P, inner, backend):
-    """Control points of the four children of the nodes ``inner`` (width ``4 * len(inner)``)."""
-    out = _children(P, inner)
-    dr.eval(out)
-    return out
-
-
-def _concatenate(levels) -> Hierarchy:
-    """Join per-level records into one :class:`Hierarchy` with child links."""
-    counts = np.array([lv["patch_index"].shape[0] for lv in levels], dtype=np.int64)
-    offsets = np.concatenate([[0], np.cumsum(counts)])
-    first_child = []
-    for d, lv in enumerate(levels):
-        fc = np.full(counts[d], -1, dtype=np.int64)
-        inner = ~lv["is_leaf"]
-        fc[inner] = offsets[d + 1] + 4 * np.arange(int(inner.sum()))
-        first_child.append(fc)
-
-    def cat(key):
-        return np.concatenate([lv[key] for lv in levels])
-
-    return Hierarchy(
-        patch_index=cat("patch_index").astype(np.int32), depth=cat("depth"),
-        uv_min=cat("uv_min"), bbox_min=cat("bbox_min"), bbox_max=cat("bbox_max"),
-        is_leaf=cat("is_leaf"), first_child=np.concatenate(first_child), error=cat("error"),
-        level_offsets=offsets,
-        control_points=cat("control_points") if "control_points" in levels[0] else None)
 
 
 def flatness(P):

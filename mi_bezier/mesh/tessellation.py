@@ -61,15 +61,13 @@ import numpy as np
 from ..core import patch as patch_math
 from ..core import patches
 from ..core.edges import PatchEdges, SharedBreakpoints, edge_uv
-from ..core.subdivision import (MAX_DEPTH, UV_BITS, UV_SCALE, Leaves, aligned_empty,
-                                array_module, backend_array, frozen, measure_leaves,
-                                subdivide_leaves)
+from ..core.subdivision import (MAX_DEPTH, RUN_LEAVES, UV_BITS, UV_SCALE, Leaves,
+                                aligned_empty, array_module, backend_array, frozen,
+                                measure_leaves, subdivide_leaves)
 
 #: Default ``max_error`` relative to the diagonal of the model's bounding box.
 DEFAULT_RELATIVE_ERROR = 1e-4
 
-#: Leaves triangulated at once (the working memory of a run is a few hundred bytes per leaf).
-RUN_LEAVES = 1 << 18
 #: Most patches in one run (their float64 control points are 384 bytes each, and a few runs
 #: are in flight at once).
 RUN_PATCHES = 1 << 16
