@@ -1,20 +1,25 @@
 """The exact backend's tree build (:mod:`mi_bezier.exact.build`), checked against a float64
 numpy reference of the subdivision: the same leaves (sub-patches), every box of the tree
-conservative for the leaves' control points, every leaf reached once, the memory of the
-arrays the kernel reads no larger than the earlier build's."""
+conservative for the leaves' control points (and the oriented boxes for every root the leaf
+step accepts), every leaf reached once, the traversal's stack never deeper than its size
+(measured per ray), the memory of the arrays the kernel reads no larger than the earlier
+build's, the control points read in chunks without changing the tree."""
 
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+import drjit as dr
 import mi_bezier  # noqa: F401  (selects the variant)
+import mitsuba as mi
 from mi_bezier import load_bpt, models
+from mi_bezier.core import patches
 from mi_bezier.core.patch import split_curve
 from mi_bezier.core.subdivision import UV_SCALE
-from mi_bezier.exact import build
-from mi_bezier.exact.build import EMPTY, LEAF_BIT, LEAF_MASK, build_tree
-from mi_bezier.exact.top_tree import top_tree
+from mi_bezier.exact import ExactIntersector, build, kernel, layout
+from mi_bezier.exact.build import build_tree
+from mi_bezier.exact.layout import EMPTY, LEAF_BIT, LEAF_MASK
 
 TEAPOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "teapot.bpt"
 
@@ -87,24 +92,11 @@ def reference_leaves(cp, leaf_flatness, max_depth=build.DEFAULT_MAX_DEPTH):
 
 # ---- Reading the tree back ----
 
-def decoded_nodes(tree):
-    """Each node's four child boxes ``(M, 4, 3)`` lo and hi, decoded as the kernel does
-    (``fma(q, s, o)`` in float32), and the references ``(M, 4)``."""
-    q = tree.node_q.reshape(-1, 16)
-    org = q[:, 0:3].view(np.float32).astype(np.float64)
-    scl = q[:, 3:6].view(np.float32).astype(np.float64)
-    shift = 8 * np.arange(4, dtype=np.uint32)
-    codes_lo = (q[:, 6:9, None] >> shift) & 255                       # (M, 3, 4)
-    codes_hi = (q[:, 9:12, None] >> shift) & 255
-    lo = (org[:, :, None] + codes_lo * scl[:, :, None]).astype(np.float32)
-    hi = (org[:, :, None] + codes_hi * scl[:, :, None]).astype(np.float32)
-    return lo.transpose(0, 2, 1), hi.transpose(0, 2, 1), q[:, 12:16]
-
-
 def leaf_paths(tree):
-    """For every leaf, the boxes on its way from the root: a list of ``(lo, hi)`` per leaf
-    (``(D, 3)`` float32 each), and how often each leaf is reached."""
-    lo, hi, refs = decoded_nodes(tree)
+    """For every leaf, the boxes on its way from the root (decoded as the kernel does, see
+    ``test_exact_layout``): a list of ``(lo, hi)`` per leaf (``(D, 3)`` float32 each), and how
+    often each leaf is reached."""
+    lo, hi, refs = layout.decode_nodes(tree.node_q)
     paths = [[] for _ in range(tree.leaf_count)]
     reached = np.zeros(tree.leaf_count, np.int64)
     stack = [(tree.root, [])]
@@ -124,15 +116,18 @@ def leaf_paths(tree):
 
 
 def obb_bounds(tree, float32_axes=False):
-    """Each leaf's oriented box decoded from its record, independently of the build's code:
-    axes ``(L, 3, 3)`` (in float64, or computed in float32 as the kernel does) and the low and
-    high bounds ``(L, 3)``, the high ones as the lower of the two float32 roundings of
-    ``fma(width, diagonal / 252, low)``."""
+    """Each leaf's oriented box decoded from its record in numpy, independently of the
+    build's code (the format's constants from ``layout``): axes ``(L, 3, 3)`` (in float64, or
+    computed in float32 as the kernel does) and the low and high bounds ``(L, 3)``, the high
+    ones as the lower of the two float32 roundings of ``fma(width, diagonal / OBB_STEPS, low)``
+    (``layout.obb_high``)."""
     rec = tree.leaf_records
     dt = np.float32 if float32_axes else np.float64
-    codes = (rec[:, 4, None] >> (10 * np.arange(3, dtype=np.uint32))) & 1023
-    n = (codes.astype(dt) * dt(2.0 / 1023.0) - dt(1.0))
-    s = ((rec[:, 3] >> 24) & 255).astype(dt) * dt(2.0 / 255.0) - dt(1.0)
+    shift = layout.NORMAL_BITS * np.arange(3, dtype=np.uint32)
+    codes = (rec[:, layout.LEAF_NORMAL, None] >> shift) & layout.NORMAL_MAX
+    n = (codes.astype(dt) * dt(2.0 / layout.NORMAL_MAX) - dt(1.0))
+    box_codes = rec[:, layout.LEAF_BOX_CODES]
+    s = layout.code_at(box_codes, 3).astype(dt) * dt(2.0 / layout.CODE_MAX) - dt(1.0)
     sign = np.where(n[:, 2] >= 0, dt(1.0), dt(-1.0))
     a = dt(-1.0) / (sign + n[:, 2])
     b = n[:, 0] * n[:, 1] * a
@@ -140,12 +135,11 @@ def obb_bounds(tree, float32_axes=False):
     b2 = np.stack([b, n[:, 1] * n[:, 1] * a + sign, -n[:, 1]], axis=1)
     a1 = (b1 + s[:, None] * b2) / np.sqrt(s * s + dt(1.0))[:, None]
     axes = np.stack([a1, np.cross(n, a1), n], axis=1).astype(np.float64)
-    low = rec[:, 5:8].view(np.float32)
-    step = tree.leaf_diagonal * np.float32(1.0 / 252.0)
-    widths = ((rec[:, 3, None] >> (8 * np.arange(3, dtype=np.uint32))) & 255)
-    fused = (widths * step[:, None].astype(np.float64) + low).astype(np.float32)
-    apart = widths.astype(np.float32) * step[:, None] + low
-    return axes, low.astype(np.float64), np.minimum(fused, apart).astype(np.float64)
+    low = rec[:, layout.LEAF_BOX_LOW:layout.LEAF_BOX_LOW + 3].view(np.float32)
+    step = tree.leaf_diagonal * np.float32(1.0 / layout.OBB_STEPS)
+    widths = layout.code_at(box_codes[:, None], np.arange(3, dtype=np.uint32))
+    high = layout.obb_high(widths, step[:, None], low)
+    return axes, low.astype(np.float64), high.astype(np.float64)
 
 
 def tree_leaf_keys(tree):
@@ -243,25 +237,62 @@ def test04_runs_and_batches_do_not_change_the_tree(monkeypatch):
     assert pieces.node_count == whole.node_count and pieces.stack_size == whole.stack_size
 
 
-def test05_mixed_sizes_every_leaf_once_and_stack_deep_enough():
-    """Patches of very different sizes (a backdrop's three and a vase's), whose top tree is
-    no longer balanced: every leaf is reached once, and the stack holds three entries per
-    level of the deepest path with room for the per-ray splits."""
-    cp = np.concatenate([models.backdrop(), models.vase() * 0.5])
-    tree = build_tree(cp)
+def random_rays(cp, count, seed):
+    """Rays from a sphere around the model towards random points of its bounding box."""
+    rng = np.random.default_rng(seed)
+    lo, hi = cp.reshape(-1, 3).min(0), cp.reshape(-1, 3).max(0)
+    w = rng.normal(size=(count, 3))
+    o = 0.5 * (lo + hi) + 1.2 * np.linalg.norm(hi - lo) * w / np.linalg.norm(w, axis=1,
+                                                                             keepdims=True)
+    d = lo + rng.random((count, 3)) * (hi - lo) - o
+    return mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)))
+
+
+def stack_cases():
+    """A backdrop's three large patches with a small vase's (an unbalanced top tree), and 256
+    copies of one torus patch (every ray that meets one meets all: each node visit pushes
+    three children)."""
+    return {"mixed": np.concatenate([models.backdrop(), models.vase() * 0.5]),
+            "copies": np.repeat(models.torus()[:1], 256, axis=0)}
+
+
+@pytest.mark.parametrize("name", ["mixed", "copies"])
+@pytest.mark.parametrize("leaf_flatness", [0.05, 0.2])
+def test05_every_leaf_once_and_measured_stack_within_its_size(variant_llvm_ad_rgb, name,
+                                                             leaf_flatness):
+    """Every leaf is reached once, no path is deeper than ``tree.levels``, and the stack a ray
+    actually uses (the kernel's own count, nearest and any hit, per-ray splits included)
+    never exceeds the stack it is given; where every child is hit it holds three entries
+    per level of the top tree."""
+    cp = stack_cases()[name]
+    tree = build_tree(cp, leaf_flatness)
     paths, reached = leaf_paths(tree)
     assert np.all(reached == 1)
-    deepest = max(len(p) for p in paths)
-    assert tree.stack_size >= 3 * deepest + 4 * build.MAX_SUB_DEPTH
+    depth = tree.leaves.depth
+    assert max(len(p) for p in paths) <= tree.levels - 1
+    X = ExactIntersector(cp, leaf_flatness=leaf_flatness)
+    assert X.buffers(dr.JitBackend.LLVM).stack_size == tree.stack_size
+    ray = random_rays(cp, 6000, 5)
+    nearest, shadow = {}, {}
+    valid = X.intersect(ray, stats=nearest)[0].numpy()
+    X.test(ray, stats=shadow)
+    assert valid.mean() > 0.2
+    deepest = max(int(nearest[kernel.STACK_DEPTH].numpy().max()),
+                  int(shadow[kernel.STACK_DEPTH].numpy().max()))
+    assert deepest <= tree.stack_size
+    if name == "copies":
+        top_levels = min(len(p) - int(d) for p, d in zip(paths, depth))
+        assert top_levels >= 4 and deepest >= 3 * top_levels
+        assert nearest["splits"].numpy().max() > 0 or leaf_flatness == 0.05
 
 
-def test06_compatible_leaf_record_and_checked_parameters():
-    """``tree.hierarchy`` still names the leaves' patches; bad parameters are refused before
-    anything is built."""
+def test06_leaves_and_checked_parameters():
+    """``tree.leaves`` names the leaves' patches; bad parameters are refused before anything
+    is built."""
     cp = np.concatenate([models.torus()[:2], models.vase()[:1] + 3.0])
     tree = build_tree(cp)
-    assert tree.hierarchy.patch_index.max() == 2
-    np.testing.assert_array_equal(tree.hierarchy.patch_index, tree.leaf_patch)
+    assert tree.leaves.patch_index.max() == 2
+    np.testing.assert_array_equal(tree.leaves.patch_index, tree.leaf_patch)
     for bad in (0.0, -0.1, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="leaf_flatness"):
             build_tree(cp, bad)
@@ -300,32 +331,12 @@ def test07_oriented_boxes_conservative_at_the_limits(leaf_flatness):
     assert np.all(reached == 1)
 
 
-def test08_leaf_code_and_depth_cap():
-    """The leaf record's parameter square (one word: depth and corner) decodes to the
-    subdivision's, in numpy and in the kernel (exact dyadic corners and sides), down to the
-    deepest level it can name; deeper ``max_depth`` asks are capped there."""
-    import drjit as dr
-    from mi_bezier.exact import kernel
-    rng = np.random.default_rng(3)
-    depth = rng.integers(0, build.LEAF_CODE_DEPTH + 1, 500)
-    depth[:2] = (0, build.LEAF_CODE_DEPTH)
-    corner = rng.integers(0, 1 << 30, (500, 2)) % (1 << depth)[:, None]
-    corner[1] = (1 << build.LEAF_CODE_DEPTH) - 1
-    uv_min = corner << (build.UV_BITS - depth)[:, None]
-    code = build.leaf_code(uv_min, depth)
-    wide = code.astype(np.int64)
-    assert np.array_equal(wide & 15, depth)
-    assert np.array_equal(np.stack([(wide >> 4) & 0x3FFF, wide >> 18], axis=1), corner)
-    T = kernel.Types(dr.JitBackend.LLVM)
-    zero = np.zeros(code.size, np.uint32)
-    _, cell, _ = kernel._leaf_record(T, T.Array4u(zero, code, zero, zero))
-    side = 2.0 ** -depth
-    np.testing.assert_array_equal(cell.size.numpy(), side)
-    np.testing.assert_array_equal(cell.u0.numpy(), corner[:, 0] * side)
-    np.testing.assert_array_equal(cell.v0.numpy(), corner[:, 1] * side)
+def test08_depth_cap():
+    """Deeper ``max_depth`` asks than a leaf record can name are capped there (the leaf code's
+    own round trip is in ``test_exact_layout``)."""
     cp = teapot()
     capped = build_tree(cp, 0.05, max_depth=30)
-    at_cap = build_tree(cp, 0.05, max_depth=build.LEAF_CODE_DEPTH)
+    at_cap = build_tree(cp, 0.05, max_depth=layout.LEAF_CODE_DEPTH)
     np.testing.assert_array_equal(capped.leaf_data, at_cap.leaf_data)
     np.testing.assert_array_equal(capped.node_q, at_cap.node_q)
 
@@ -347,14 +358,12 @@ def test09_node_codes_hold_any_box():
     ref = rng.integers(0, 1 << 20, (M, 4)).astype(np.uint32)
     ref[rng.random((M, 4)) < 0.2] = EMPTY
     words = build._quantize_nodes(np.concatenate([lo, hi], axis=1), ref)
-
-    class Nodes:
-        node_q = words
-    d_lo, d_hi, d_ref = decoded_nodes(Nodes)
+    d_lo, d_hi, d_ref = layout.decode_nodes(words)
     np.testing.assert_array_equal(d_ref, ref)
     valid = (ref != EMPTY)[:, :, None]
     lo_t, hi_t = lo.transpose(0, 2, 1), hi.transpose(0, 2, 1)
-    origin = words.reshape(-1, 16)[:, None, 0:3].view(np.float32)
+    first = layout.NODE_ORIGIN
+    origin = words.reshape(-1, layout.NODE_WORDS)[:, None, first:first + 3].view(np.float32)
     assert np.all(~valid | (d_lo <= lo_t)) and np.all(~valid | (d_hi >= hi_t))
     # The spare ulp, except at a low code of 0 (the origin itself, decoded exactly).
     spare = (np.nextafter(d_lo, np.float32(np.inf)) <= lo_t) | (d_lo == origin)
@@ -370,3 +379,67 @@ def test10_patch_scale_is_the_normal_scale(name):
     cp = MODELS[name]()
     np.testing.assert_array_equal(build_tree(cp, 0.2).patch_scale,
                                   normal_scale(cp).astype(np.float32))
+
+
+def leaf_surface(nets, s, t):
+    """``S(s, t)`` of each leaf's net ``(L, 4, 4, 3)`` at leaf-local parameters ``s, t`` (any
+    numbers: the polynomial beyond the leaf), float64: ``(L, P, 3)`` for ``P`` parameters."""
+    def basis(x):
+        x = np.asarray(x, np.float64)[:, None]
+        k = np.arange(4)
+        return np.array([1, 3, 3, 1]) * x ** k * (1 - x) ** (3 - k)         # (P, 4)
+    return np.einsum("pi,pj,lijc->lpc", basis(s), basis(t), nets)
+
+
+@pytest.mark.parametrize("name", ["teapot", "vase", "small_far"])
+def test11_oriented_boxes_hold_every_accepted_root(name):
+    """Every point the leaf step can accept on a ray from the world origin lies in the leaf's
+    oriented box (as the kernel decodes it): the surface over the leaf's square widened by the
+    border margin, each point with the residual tolerance around it (the kernel's constants),
+    along float64 and float32 axes. This is what :func:`layout.obb_pad_slack` asserts in
+    general; here it is checked on real leaves and roots."""
+    cp = small_far_patches() if name == "small_far" else MODELS[name]()
+    tree = build_tree(cp, 0.05, oriented_boxes=True)
+    reference = reference_leaves(cp, 0.05)
+    nets = np.stack([reference[k] for k in tree_leaf_keys(tree)])
+    e = kernel.BORDER_MARGIN
+    grid = np.linspace(-e, 1.0 + e, 7)
+    s, t = (x.ravel() for x in np.meshgrid(grid, grid, indexing="ij"))
+    X = leaf_surface(nets, s, t)                                             # (L, P, 3)
+    # The residual tolerance on a ray from the origin: the stored diagonal's share (the whole
+    # leaf) and the rounding share of the distance along the ray, at most |X|.
+    tol = (kernel.RESIDUAL_RELATIVE * tree.leaf_diagonal.astype(np.float64))[:, None] + \
+        kernel.RESIDUAL_ROUNDING * np.linalg.norm(X, axis=2)
+    for float32_axes in (False, True):
+        axes, low, high = obb_bounds(tree, float32_axes)
+        proj = np.einsum("lpc,lkc->lpk", X, axes)
+        inside = (proj - tol[..., None] >= low[:, None]) & (proj + tol[..., None] <= high[:, None])
+        assert inside.all(), (float32_axes, np.flatnonzero(~inside.all(axis=(1, 2)))[:5])
+
+
+def test12_built_from_chunks_without_a_float64_copy(variant_llvm_ad_rgb):
+    """A float32 array with a transform, read in world-space chunks
+    (:class:`~mi_bezier.core.patches.ControlPoints`, small chunks here), builds the tree of its
+    float64 world copy bit for bit, and the intersector keeps no float64 copy of the control
+    points: the tree's float32 buffer is the only one, and the uploaded buffers map it."""
+    cp32 = np.ascontiguousarray(models.grid_of(models.torus(), 3), dtype=np.float32)
+    to_world = np.array([[0.0, -2.0, 0.0, 1.0], [1.5, 0.0, 0.0, -3.0], [0.0, 0.0, 0.5, 2.0],
+                         [0.0, 0.0, 0.0, 1.0]])
+    source = patches.ControlPoints(cp32, to_world)
+    source.CHUNK_PATCHES = 7
+    world = source.world()
+    whole, chunked = build_tree(world), build_tree(source)
+    for name in build.DEVICE_ARRAYS:
+        np.testing.assert_array_equal(getattr(chunked, name), getattr(whole, name))
+    assert chunked.stack_size == whole.stack_size and chunked.root == whole.root
+    X = ExactIntersector(source)
+    np.testing.assert_array_equal(X.bbox_min, world.reshape(-1, 3).min(0))
+    kept = [v for v in vars(X).values() if isinstance(v, np.ndarray) and v.dtype == np.float64
+            and v.size >= world.size]
+    assert not kept
+    B = X.buffers(dr.JitBackend.LLVM)
+    for name in build.DEVICE_ARRAYS:
+        array = getattr(X.tree, name)
+        assert array.ctypes.data % 64 == 0
+        # Mapped, not copied: the device array reads the tree's own memory.
+        assert getattr(B, name).numpy().ctypes.data == array.ctypes.data

@@ -218,7 +218,7 @@ def test09_one_exact_query_for_several_shapes(variant_llvm_ad_rgb):
         "mid": {"type": "bezier", "control_points": flat_patch(1.0, -1.0, 0.0)},
         "high": {"type": "bezier", "control_points": flat_patch(2.0, -0.5, 0.0)}})
     geometry = ExactGeometry.of(scene)
-    assert geometry.exact.tree.hierarchy.patch_index.max() == 2   # the three patches, one tree
+    assert geometry.exact.tree.leaves.patch_index.max() == 2   # the three patches, one tree
     integrator = mi.load_dict({"type": "exact_aov",
                                "aovs": "p:position,s:shape_index,n:exact_nodes,l:exact_leaves"})
     assert integrator.aov_names() == ["p.X", "p.Y", "p.Z", "s.I", "n.I", "l.I"]

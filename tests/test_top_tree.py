@@ -18,7 +18,7 @@ import mi_bezier  # noqa: F401  (selects the variant)
 import mitsuba as mi
 from mi_bezier import load_bpt
 from mi_bezier.exact import ExactIntersector, build
-from mi_bezier.exact.build import EMPTY, LEAF_BIT
+from mi_bezier.exact.layout import EMPTY, LEAF_BIT
 from mi_bezier import models
 from mi_bezier.exact.top_tree import SAH_ALL_CUTS, SAH_BINS, SAH_EXTRA_LEVELS, sah_cuts, top_tree
 

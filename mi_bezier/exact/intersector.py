@@ -20,9 +20,13 @@ class ExactIntersector:
 
     Construction builds the tree in numpy (float64 bounds, float32 storage); its buffers are
     uploaded to a Dr.Jit backend the first time a method runs there (or by :meth:`prepare`).
+    The control points are kept once, in the tree's float32 buffer (``tree.patch_cp``), which
+    the backend's buffers map.
 
     Args:
-        control_points: ``(N, 4, 4, 3)`` world-space control points ``P[i][j]``.
+        control_points: ``(N, 4, 4, 3)`` world-space control points ``P[i][j]`` (float32 or
+            float64, read in float64 chunks without a copy of the whole), or a
+            :class:`~mi_bezier.core.patches.ControlPoints`.
         leaf_flatness: leaf criterion, or ``None`` for the default choice (see
             :func:`~mi_bezier.exact.build.build_tree`).
         max_depth: deepest subdivision level.
@@ -31,24 +35,23 @@ class ExactIntersector:
             :func:`~mi_bezier.exact.build.build_tree`).
 
     Attributes:
-        control_points: the ``(N, 4, 4, 3)`` float64 input.
         tree: the :class:`~mi_bezier.exact.build.Tree`.
         bbox_min, bbox_max: ``(3,)`` float64 bounds of all control points.
     """
 
     def __init__(self, control_points, leaf_flatness: float | None = None,
                  max_depth: int = DEFAULT_MAX_DEPTH, oriented_boxes: bool | None = None):
-        self.control_points = patches.validate(control_points)
-        self.tree = build_tree(self.control_points, leaf_flatness, max_depth, oriented_boxes)
-        self.bbox_min, self.bbox_max = patches.source(self.control_points).bounds()
+        source = patches.source(control_points)
+        self.tree = build_tree(source, leaf_flatness, max_depth, oriented_boxes)
+        self.bbox_min, self.bbox_max = source.bounds()
         self._buffers = {}
 
     # ---- Sizes ----
 
     @property
-    def hierarchy(self):
-        """The :class:`~mi_bezier.core.subdivision.Hierarchy` of the leaves."""
-        return self.tree.hierarchy
+    def leaves(self):
+        """The leaves' sub-patches (:class:`~mi_bezier.exact.build.TreeLeaves`)."""
+        return self.tree.leaves
 
     @property
     def leaf_count(self) -> int:

@@ -1,13 +1,14 @@
 """The exact ray × patch traversal kernel: one symbolic Dr.Jit loop over all rays.
 
 It reads the arrays of a :class:`~mi_bezier.exact.build.Tree` (flat leaves in a 4-wide box
-tree) uploaded to one backend (:class:`Buffers`), and works on detached ``drjit.llvm`` or
-``drjit.cuda`` types only; it imports nothing from Mitsuba.
+tree) uploaded to one backend (:class:`Buffers`), in the formats of
+:mod:`~mi_bezier.exact.layout`, and works on detached ``drjit.llvm`` or ``drjit.cuda`` types
+only; it imports nothing from Mitsuba.
 
 - boxes are visited nearest first: a per-lane stack in local memory, the hit children of a node
   sorted by entry distance; a box farther than the best hit so far is skipped. A node is one
   64-byte line: its children's boxes quantized to 8 bits on the node's own grid
-  (:func:`~mi_bezier.exact.build._quantize_nodes`, decoded conservatively), and the four references;
+  (:func:`~mi_bezier.exact.layout.decode_node_boxes`, conservative), and the four references;
 - a leaf record is 16 bytes (patch, parameter square, diagonal), 32 with its padded
   oriented box (flat leaves): that box is tested first (:func:`_obb_keep`) in the descent,
   so that most leaves whose hull misses the ray cost a descent step, not a leaf step;
@@ -49,7 +50,7 @@ tree) uploaded to one backend (:class:`Buffers`), and works on detached ``drjit.
 Performance notes (LLVM backend): min/max are compare-and-select (:func:`_fmin`), one
 instruction where ``dr.minimum`` is several. The 4-wide gathers (``dr.gather(Array4f, ...)``)
 compile to packet loads because every buffer is 64-byte aligned (:class:`Buffers`); from
-unaligned memory they are four hardware gathers each, 25-35 % slower overall.
+unaligned memory they would be four hardware gathers each.
 
 :func:`trace` is pure (gathers only, no scatter), so it can become a native shape
 intersection.
@@ -65,9 +66,13 @@ import drjit as dr
 import numpy as np
 
 from ..core import patch as patch_math
+from ..core.patches import FLOATS_PER_PATCH
 from ..core.subdivision import aligned_empty
-from .build import (NEWTON_FLATNESS, DEVICE_ARRAYS, EMPTY, LEAF_BIT, LEAF_MASK,
-                    MAX_SUB_DEPTH, OBB_STEPS, SUB_BIT, Tree, obb_axes, orthonormal_basis)
+from .build import DEVICE_ARRAYS, Tree
+from .layout import (EMPTY, LEAF_BIT, LEAF_CODE, LEAF_DIAGONAL, LEAF_MASK, LEAF_PATCH,
+                     NEWTON_FLATNESS, NODE_WORDS, SUB_BIT, SUB_CODE_DEPTH, decode_node_boxes,
+                     decode_obb, entry_distance_bits, entry_ref, leaf_cell, obb_pad_slack,
+                     orthonormal_basis, pack_entry, sub_code, sub_corner, sub_depth)
 from .ray_order import coherent_order
 
 #: Newton steps per leaf (quadratic convergence from a start inside a flat leaf).
@@ -88,26 +93,45 @@ BORDER_MARGIN = 1e-4
 #: Residual tolerance: relative to the leaf diagonal, plus float32 rounding of the projection,
 #: relative to the net's distance from the ray's origin along the ray (the control points
 #: are taken relative to the origin, which rounds them by that distance's ulps, not the
-#: origin's: a tolerance that grew with the origin's magnitude widened the silhouettes of a
-#: model far from the world's origin by up to 1e-6 of that magnitude).
+#: origin's magnitude: a tolerance growing with the magnitude would widen the silhouettes of
+#: a model far from the world's origin).
 RESIDUAL_RELATIVE = 4e-6
 RESIDUAL_ROUNDING = 1e-6
+#: The oriented-box test's margin per unit of the origin's magnitude: the residual
+#: tolerance's rounding term for the origin's share of the distance, and float32 rounding of
+#: the origin's projection on the box's axes (the box's own pads cover the leaf's share).
+OBB_ORIGIN_MARGIN = 4e-6
+#: Relative widening of a slab test's exit distance (about 4 ulps of 1, 2**-21): its rounding must
+#: never drop a box the ray touches.
+SLAB_ROUNDING = 4.8e-7
+#: Direction components below this in magnitude are replaced by it, signed, before a
+#: reciprocal: no ``0 * inf = NaN`` in a slab test (far above float32's smallest normal).
+SAFE_DIRECTION = 1e-30
+#: The mean Jacobian of a leaf counts as regular for :func:`_precondition` when the squared
+#: sine of the angle between its columns exceeds this (about 0.06 degrees).
+REGULAR_SINE2 = 1e-6
+#: A Newton step longer than this (in (sub-)leaf units) is scaled back to it, so a bad start
+#: cannot run away.
+NEWTON_MAX_STEP = 0.5
+#: Newton's iterates stay within this (in (sub-)leaf units) of the (sub-)leaf's square: wide
+#: enough for every root the margins accept, narrow enough to stay on this part of the patch.
+NEWTON_WINDOW = 0.5
 
-#: Per-ray traversal counts that :func:`trace` can report: descent iterations, inner nodes
-#: visited, leaf steps, leaf steps that ran Newton (the hull test left a candidate), and leaf
-#: steps that split the leaf because one root could not be proven (the fallback).
+if min(obb_pad_slack(RESIDUAL_RELATIVE, RESIDUAL_ROUNDING, BORDER_MARGIN,
+                     OBB_ORIGIN_MARGIN)) <= 1.0:
+    raise AssertionError("the oriented boxes' pads do not cover the leaf step's acceptance")
+
 #: The traversal's loops are always traced symbolically: they run on detached values, so an
 #: AD render (which switches Mitsuba's loops to evaluated mode) need not launch a kernel per
 #: iteration.
 LOOP_MODE = "symbolic"
 
+#: Per-ray traversal counts that :func:`trace` can report: descent iterations, inner nodes
+#: visited, leaf steps, leaf steps that ran Newton (the hull test left a candidate), and leaf
+#: steps that split the leaf because one root could not be proven (the fallback).
 STATISTICS = ("steps", "nodes", "leaves", "newton", "splits")
-
-#: Resolution of a sub-rectangle code (:func:`_sub_rect`): 8 bits per parameter, so leaves
-#: split during traversal at most this deep.
-SUB_CODE_DEPTH = 8
-#: Stack sizes are rounded up to a multiple of this (see :attr:`Buffers.stack_size`).
-STACK_ROUNDING = 8
+#: Reported beside :data:`STATISTICS`: the most entries the ray's stack held.
+STACK_DEPTH = "stack"
 
 
 class Types:
@@ -130,12 +154,12 @@ class Types:
 class Buffers:
     """A :class:`~mi_bezier.exact.build.Tree` uploaded to one backend.
 
-    The numpy arrays are copied to 64-byte aligned memory and mapped there. Dr.Jit compiles
-    4-wide gathers from a 64-byte aligned source into packet loads, and others into four
-    hardware gathers: with numpy's own (varying) alignment the traversal was 25-35 % slower
-    and each process compiled a kernel of its own, missing Dr.Jit's kernel cache. (Memory
-    Dr.Jit allocates itself would need a scatter, which is not allowed when the buffers are
-    first uploaded inside a symbolic loop.)
+    The numpy arrays are mapped where they are (the build allocates them 64-byte aligned;
+    others are copied to such memory first). Dr.Jit compiles 4-wide gathers from a 64-byte
+    aligned source into packet loads, and others into four hardware gathers; the alignment
+    also enters the compiled kernel, so a varying one would miss Dr.Jit's kernel cache.
+    (Memory Dr.Jit allocates itself would need a scatter, which is not allowed when the
+    buffers are first uploaded inside a symbolic loop.)
 
     Args:
         tree: the :class:`~mi_bezier.exact.build.Tree`.
@@ -151,19 +175,12 @@ class Buffers:
         #: Whether the leaf records hold oriented boxes, and their size in 4-word packets.
         self.oriented_boxes = tree.oriented_boxes
         self.leaf_packets = tree.leaf_words // 4
-        #: How deep a leaf may be split during traversal: the tree's
-        #: :data:`~mi_bezier.exact.build.MAX_SUB_DEPTH`, one level deeper for each doubling of
-        #: its leaves' ``curvature`` over ``NEWTON_FLATNESS`` (leaves grow like the flatness),
-        #: so the smallest sub-leaves are as small as a ``NEWTON_FLATNESS`` tree's and nearest
-        #: roots at grazing rays and folds are resolved as finely; the stack grows by the
-        #: pushes of the extra levels.
-        extra = int(np.ceil(np.log2(max(tree.curvature, NEWTON_FLATNESS) / NEWTON_FLATNESS)
-                            - 1e-9))
-        self.max_sub_depth = min(SUB_CODE_DEPTH, MAX_SUB_DEPTH + extra)
-        #: Rounded up to a multiple of :data:`STACK_ROUNDING`, so that trees of about the same
-        #: depth share a kernel.
-        stack_size = tree.stack_size + 4 * (self.max_sub_depth - MAX_SUB_DEPTH)
-        self.stack_size = -(-stack_size // STACK_ROUNDING) * STACK_ROUNDING
+        #: How deep a leaf may be split during traversal
+        #: (:func:`~mi_bezier.exact.layout.max_sub_depth`: nearest roots at grazing rays and
+        #: folds are resolved as finely as in a ``NEWTON_FLATNESS`` tree), and the entries of
+        #: the per-lane stack (:func:`~mi_bezier.exact.layout.stack_size`), both the tree's.
+        self.max_sub_depth = tree.max_sub_depth
+        self.stack_size = tree.stack_size
         #: Whether leaves may be too curved for Newton (a coarse tree), refined per ray.
         self.refine = tree.curvature > NEWTON_FLATNESS
         #: Values of one tree that would otherwise be literals in the kernel's code (one
@@ -172,7 +189,8 @@ class Buffers:
         #: A 16-word array made from numpy (not a width-1 one, which Dr.Jit would make a
         #: literal, nor an evaluated one: the buffers may be first uploaded inside a symbolic
         #: loop).
-        tolerance_side = min(1.0, NEWTON_FLATNESS / max(tree.curvature, 1e-30))
+        tolerance_side = 1.0 if tree.curvature <= NEWTON_FLATNESS else \
+            NEWTON_FLATNESS / tree.curvature
         constants = np.zeros(16, np.uint32)
         constants[0] = tree.root
         constants[1] = np.array([tolerance_side], np.float32).view(np.uint32)[0]
@@ -223,7 +241,10 @@ class Buffers:
 
 
 def _aligned(array):
-    """A copy of the 1D ``array`` at a 64-byte boundary (kept alive by the view's base)."""
+    """The 1D ``array`` itself where it starts at a 64-byte boundary, else a copy there (kept
+    alive by the view's base)."""
+    if array.flags.c_contiguous and array.ctypes.data % 64 == 0:
+        return array
     view = aligned_empty(array.shape, array.dtype)
     view[...] = array
     return view
@@ -303,7 +324,7 @@ def trace(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats=None):
         active: lane mask.
         any_hit: stop at the first hit found (shadow rays).
         stats: ``None``, or a dict that receives per-ray counts, one ``UInt32`` array for each
-            name of :data:`STATISTICS`.
+            name of :data:`STATISTICS` and for :data:`STACK_DEPTH`.
 
     Returns:
         ``(valid, t, u, v, patch)``: ``t`` in units of ``d`` (``inf`` where not valid),
@@ -327,9 +348,7 @@ def trace(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats=None):
     dn = dr.select(active, d_unit / unit_length, T.Array3f(0, 0, 1))
     o = dr.select(active, o, 0.0)
     n1, n2 = orthonormal_basis(dn, T.Array3f)
-    # Safe reciprocal for the slab tests: no 0 · inf = NaN.
-    tiny = 1e-30
-    inv_d = dr.rcp(dr.select(dr.abs(dn) < tiny, dr.copysign(tiny, dn), dn))
+    inv_d = dr.rcp(dr.select(dr.abs(dn) < SAFE_DIRECTION, dr.copysign(SAFE_DIRECTION, dn), dn))
     ray = RayFrame(o=o, d=dn, n1=n1, n2=n2, inv_d=inv_d, o_scale=dr.max(dr.abs(o)))
     t_max = dr.select(active, dr.minimum(maxt * length, dr.largest(T.Float)), 0.0)
 
@@ -401,7 +420,7 @@ def _broadcast(T, o, d, maxt, active):
 def _no_rays(T, stats):
     """The answer of :func:`trace` to no rays (Dr.Jit cannot trace the loop at width 0)."""
     if stats is not None:
-        stats.update({name: dr.zeros(T.UInt32, 0) for name in STATISTICS})
+        stats.update({name: dr.zeros(T.UInt32, 0) for name in STATISTICS + (STACK_DEPTH,)})
     return (dr.zeros(T.Bool, 0), dr.zeros(T.Float, 0), dr.zeros(T.Float, 0),
             dr.zeros(T.Float, 0), dr.zeros(T.UInt32, 0))
 
@@ -409,7 +428,7 @@ def _no_rays(T, stats):
 #: Frozen traversals kept by :func:`trace_evaluated` (one per layout and kind of query; the
 #: least recently used is dropped), and recordings kept by each: Dr.Jit records again where
 #: it cannot prove a recording fits the inputs (rays mapped from numpy arrays of another
-#: alignment, measured; rays made by Dr.Jit replay at any width).
+#: alignment; rays made by Dr.Jit replay at any width).
 REPLAY_RECORDINGS = 16
 RECORDINGS_PER_KEY = 8
 _recorders = {}
@@ -420,8 +439,8 @@ def _recorder(layout, any_hit, with_stats):
     ``(arrays, o, d, maxt, active)`` returning ``(trace's result, counts)``.
 
     One frozen function per key, whose inputs are Dr.Jit arrays only: Dr.Jit 1.5's
-    :func:`drjit.freeze` can miss a change of the plain Python values among its inputs
-    (measured: a changed ``bool`` after a tuple of them replayed the other recording)."""
+    :func:`drjit.freeze` can miss a change of the plain Python values among its inputs (a
+    changed ``bool`` after a tuple of them replays the other recording)."""
     key = (layout, any_hit, with_stats)
     replay = _recorders.pop(key, None)
     if replay is None:
@@ -459,8 +478,8 @@ def _traverse(B, ray, t_max, active, any_hit, stats=None):
               patch=dr.zeros(T.UInt32, width))
     done = ~active
     # Traversal statistics (only traced when asked for; see STATISTICS).
-    n_steps, n_nodes, n_leaves, n_newton, n_splits = (dr.zeros(T.UInt32, width)
-                                                      for _ in STATISTICS)
+    n_steps, n_nodes, n_leaves, n_newton, n_splits, n_stack = (
+        dr.zeros(T.UInt32, width) for _ in STATISTICS + (STACK_DEPTH,))
     one, zero = T.UInt32(1), T.UInt32(0)
 
     # While-while traversal: descend through inner nodes until every lane holds a leaf (or
@@ -479,6 +498,7 @@ def _traverse(B, ray, t_max, active, any_hit, stats=None):
                 cur_sub = dr.zeros(T.UInt32, width)
                 if stats is not None:
                     n_nodes += 1
+                    n_stack = dr.maximum(n_stack, sp)
             # A leaf fresh from the node visit, or popped in the last step.
             if ((cur & LEAF_BIT) != 0) & (cur_t <= hit.t) & ~passed:
                 if B.oriented_boxes:
@@ -500,6 +520,7 @@ def _traverse(B, ray, t_max, active, any_hit, stats=None):
                 n_leaves += 1
                 n_newton += dr.select(candidate, one, zero)
                 n_splits += dr.select(split, one, zero)
+                n_stack = dr.maximum(n_stack, sp)
             sp = _skip_culled(T, stack, sp, hit.t)
             passed = dr.zeros(T.Bool, width)
             sp, cur, cur_t, cur_sub, done = _pop_next(T, stack, stack_sub, sp, cur, cur_t,
@@ -509,6 +530,7 @@ def _traverse(B, ray, t_max, active, any_hit, stats=None):
 
     if stats is not None:
         stats.update(zip(STATISTICS, (n_steps, n_nodes, n_leaves, n_newton, n_splits)))
+        stats[STACK_DEPTH] = n_stack
     # A hit lowers hit.t (roots are accepted only below it), so no flag is carried.
     return hit.t < t_max, hit
 
@@ -525,18 +547,13 @@ def _fmax(a, b):
     return dr.select(a > b, a, b)
 
 
-def _pack(T, ref, t):
-    """A stack entry: ``ref`` in the low 32 bits, the bits of ``t`` in the high ones."""
-    return T.UInt64(ref) | (T.UInt64(dr.reinterpret_array(T.UInt32, t)) << 32)
-
-
 def _top_culled(T, stack, sp, t_best):
     """Whether the stack's top entry lies beyond ``t_best`` (false on an empty stack).
 
     Entry distances are non-negative floats, whose bit patterns order like the floats."""
     entry = stack[dr.select(sp > 0, sp - 1, 0)]
     bound = T.UInt32(dr.reinterpret_array(T.UInt32, t_best))
-    return (sp > 0) & (T.UInt32(entry >> 32) > bound)
+    return (sp > 0) & (entry_distance_bits(T, entry) > bound)
 
 
 @dr.syntax
@@ -565,8 +582,8 @@ def _pop_next(T, stack, stack_sub, sp, cur, cur_t, cur_sub, done):
 def _pop(T, stack, stack_sub, sp):
     """Entry ``sp`` of the stack: ``(ref, t, sub)``."""
     entry = stack[sp]
-    ref = T.UInt32(entry & 0xFFFFFFFF)
-    t = dr.reinterpret_array(T.Float, T.UInt32(entry >> 32))
+    ref = entry_ref(T, entry)
+    t = dr.reinterpret_array(T.Float, entry_distance_bits(T, entry))
     sub = dr.select((ref & SUB_BIT) != 0, stack_sub[sp], 0)
     return ref, t, sub
 
@@ -575,17 +592,9 @@ def _visit_node(B, node, ray, t_best, stack, sp):
     """Slab-test the four children of ``node``; push the far ones, return the nearest."""
     T = B.types
     o, inv_d = ray.o, ray.inv_d
-    W0, W1, W2, refs = (dr.gather(T.Array4u, B.node_q, node * 4 + k) for k in range(4))
-    f = lambda w: dr.reinterpret_array(T.Float, w)                  # noqa: E731
-    org = (f(W0.x), f(W0.y), f(W0.z))
-    scl = (f(W0.w), f(W1.x), f(W1.y))
-    q_lo, q_hi = (W1.z, W1.w, W2.x), (W2.y, W2.z, W2.w)
-
-    def decode(k, q):
-        return T.Array4f(*(dr.fma(T.Float((q >> (8 * c)) & 0xFF), scl[k], org[k])
-                           for c in range(4)))
-    lo_x, lo_y, lo_z = (decode(k, q_lo[k]) for k in range(3))
-    hi_x, hi_y, hi_z = (decode(k, q_hi[k]) for k in range(3))
+    packets = NODE_WORDS // 4
+    *words, refs = (dr.gather(T.Array4u, B.node_q, node * packets + k) for k in range(packets))
+    (lo_x, lo_y, lo_z), (hi_x, hi_y, hi_z) = decode_node_boxes(T, words)
     t0x, t1x = (lo_x - o.x) * inv_d.x, (hi_x - o.x) * inv_d.x
     t0y, t1y = (lo_y - o.y) * inv_d.y, (hi_y - o.y) * inv_d.y
     t0z, t1z = (lo_z - o.z) * inv_d.z, (hi_z - o.z) * inv_d.z
@@ -594,7 +603,7 @@ def _visit_node(B, node, ray, t_best, stack, sp):
     far = _fmin(_fmin(_fmax(t0x, t1x), _fmax(t0y, t1y)),
                      _fmax(t0z, t1z))
     # Conservative: a rounding in the slab test must never drop a box the ray touches.
-    far = _fmin(far * (1.0 + 4.8e-7), t_best)
+    far = _fmin(far * (1.0 + SLAB_ROUNDING), t_best)
     keys, ids = [], []
     for c in range(4):
         h = (near[c] <= far[c]) & (refs[c] != EMPTY)
@@ -614,43 +623,36 @@ def _push_far(T, stack, sp, ids, keys):
     if keys[1] < dr.inf:
         if keys[2] < dr.inf:
             if keys[3] < dr.inf:
-                stack[sp] = _pack(T, ids[3], keys[3])
+                stack[sp] = pack_entry(T, ids[3], keys[3])
                 sp += 1
-            stack[sp] = _pack(T, ids[2], keys[2])
+            stack[sp] = pack_entry(T, ids[2], keys[2])
             sp += 1
-        stack[sp] = _pack(T, ids[1], keys[1])
+        stack[sp] = pack_entry(T, ids[1], keys[1])
         sp += 1
     return sp
 
 
 def _obb_keep(B, leaf, ray, t_best):
     """Whether the ray meets the leaf's padded oriented box
-    (:func:`~mi_bezier.exact.build._leaf_words`) within ``[0, t_best]``: two packets of the
+    (:func:`~mi_bezier.exact.layout.decode_obb`) within ``[0, t_best]``: two packets of the
     leaf record instead of the leaf's 48 floats and a slab test instead of the projection.
-    The axes are decoded by :func:`~mi_bezier.exact.build.obb_axes` (unit up to 0.4 %),
-    the high bounds as ``fma(width, diagonal / OBB_STEPS, low)``; the runtime
-    margin covers float32 rounding of the dot products."""
+    The box's pads and the margin :data:`OBB_ORIGIN_MARGIN` exceed the reach of a root the
+    leaf step accepts (:func:`~mi_bezier.exact.layout.obb_pad_slack`)."""
     T = B.types
     o, dn = ray.o, ray.d
-    P0, P1 = (dr.gather(T.Array4u, B.leaf_data, leaf * 2 + k) for k in range(2))
-    f = lambda w: dr.reinterpret_array(T.Float, w)                  # noqa: E731
-    axes = obb_axes(P1.x, P0.w >> 24, T.Float, T.Array3f)
-    step = f(P0.z) * (1.0 / OBB_STEPS)
-    lows = (f(P1.y), f(P1.z), f(P1.w))
-    bounds = [(lo, dr.fma(T.Float((P0.w >> (8 * k)) & 0xFF), step, lo))
-              for k, lo in enumerate(lows)]
-    margin = 4e-6 * ray.o_scale
-    tiny = 1e-30
+    head, box = (dr.gather(T.Array4u, B.leaf_data, leaf * B.leaf_packets + k) for k in range(2))
+    axes, bounds = decode_obb(T, head, box)
+    margin = OBB_ORIGIN_MARGIN * ray.o_scale
     near, far = T.Float(0.0), T.Float(t_best)
     for a, (lo, hi) in zip(axes, bounds):
         p = dr.fma(a.x, o.x, dr.fma(a.y, o.y, a.z * o.z))
         q = dr.fma(a.x, dn.x, dr.fma(a.y, dn.y, a.z * dn.z))
-        inv = dr.rcp(dr.select(dr.abs(q) < tiny, dr.copysign(tiny, q), q))
+        inv = dr.rcp(dr.select(dr.abs(q) < SAFE_DIRECTION, dr.copysign(SAFE_DIRECTION, q), q))
         t0 = (lo - margin - p) * inv
         t1 = (hi + margin - p) * inv
         near = _fmax(near, _fmin(t0, t1))
         far = _fmin(far, _fmax(t0, t1))
-    return near <= far * (1.0 + 4.8e-7)
+    return near <= far * (1.0 + SLAB_ROUNDING)
 
 
 def _visit_leaf(B, leaf, sub, entry_t, ray, hit, stack, stack_sub, sp, any_hit=False):
@@ -669,7 +671,8 @@ def _visit_leaf(B, leaf, sub, entry_t, ray, hit, stack, stack_sub, sp, any_hit=F
     patch, cell, diagonal = _leaf_record(T, record)
     # The patch's net in the ray frame, then restricted to the (sub-)leaf: leaves keep no
     # control points of their own (restriction commutes with the projection, both affine).
-    X = [dr.gather(T.Array4f, B.patch_cp, patch * 12 + k) for k in range(12)]
+    packets = FLOATS_PER_PATCH // 4
+    X = [dr.gather(T.Array4f, B.patch_cp, patch * packets + k) for k in range(packets)]
     q = Net([], [], [])
     for m in range(16):
         r = T.Array3f(*(X[(3 * m + c) // 4][(3 * m + c) % 4] for c in range(3))) - ray.o
@@ -718,15 +721,10 @@ def _visit_leaf(B, leaf, sub, entry_t, ray, hit, stack, stack_sub, sp, any_hit=F
 
 
 def _leaf_record(T, record):
-    """The first packet of a leaf record: ``(patch, LeafCell, diagonal)``. The cell is
-    decoded from :func:`~mi_bezier.exact.build.leaf_code`, exactly (dyadic: the side
-    ``2**-depth`` is built from its exponent bits)."""
-    code = record.y
-    depth = code & 15
-    size = dr.reinterpret_array(T.Float, (127 - depth) << 23)
-    cell = LeafCell(u0=T.Float((code >> 4) & 0x3FFF) * size, v0=T.Float(code >> 18) * size,
-                    size=size)
-    return record.x, cell, dr.reinterpret_array(T.Float, record.z)
+    """The first packet of a leaf record: ``(patch, LeafCell, diagonal)``, the cell decoded
+    exactly (:func:`~mi_bezier.exact.layout.leaf_cell`)."""
+    cell = LeafCell(*leaf_cell(T, record[LEAF_CODE]))
+    return record[LEAF_PATCH], cell, dr.reinterpret_array(T.Float, record[LEAF_DIAGONAL])
 
 
 @dr.syntax
@@ -815,7 +813,7 @@ def _push_children(T, split, leaf, sub, rect, q, tol, entry_t, t_best, stack, st
 
 def _push_split(T, leaf, sub, depth, q, tol, entry_t, t_best, stack, stack_sub, sp):
     lead = SUB_CODE_DEPTH - 1 - depth
-    su0, sv0 = (sub >> 4) & 0xFF, (sub >> 12) & 0xFF
+    su0, sv0 = sub_corner(sub, 0), sub_corner(sub, 1)
     halves = [patch_math.split_net(c) for c in (q.x, q.y, q.z)]   # [coord][s][t] -> 16 points
     wide = 2.0 * tol
     keys, codes = [], []
@@ -826,12 +824,12 @@ def _push_split(T, leaf, sub, depth, q, tol, entry_t, t_best, stack, stack_sub, 
             (z_hi > -wide) & (z_lo <= t_best + wide)
         keep &= ~_separated(child.x, child.y, wide)
         keys.append(dr.select(keep, _fmax(z_lo - wide, entry_t), dr.inf))
-        codes.append((depth + 1) | ((su0 + (T.UInt32(c >> 1) << lead)) << 4) |
-                     ((sv0 + (T.UInt32(c & 1) << lead)) << 12))
+        codes.append(sub_code(depth + 1, su0 + (T.UInt32(c >> 1) << lead),
+                              sv0 + (T.UInt32(c & 1) << lead)))
     _sort4(keys, codes)
     ref = T.UInt32(leaf | LEAF_BIT | SUB_BIT)
     for c in (3, 2, 1, 0):
-        stack[sp] = _pack(T, ref, keys[c])
+        stack[sp] = pack_entry(T, ref, keys[c])
         stack_sub[sp] = codes[c]
         sp = sp + dr.select(keys[c] < dr.inf, T.UInt32(1), T.UInt32(0))
     return sp
@@ -840,7 +838,7 @@ def _push_split(T, leaf, sub, depth, q, tol, entry_t, t_best, stack, stack_sub, 
 def _flat(q, dx, dy, dz):
     """Whether the net ``q`` is flat enough for Newton: the leaf bound of
     :func:`~mi_bezier.core.subdivision.leaf_error` (in the ray frame, where it is the same)
-    below :data:`~mi_bezier.exact.build.NEWTON_FLATNESS` times the net's diagonal."""
+    below :data:`~mi_bezier.exact.layout.NEWTON_FLATNESS` times the net's diagonal."""
     P = [(q.x[m], q.y[m], q.z[m]) for m in range(16)]
     worst = None
     for i in range(4):
@@ -873,12 +871,12 @@ def _sort4(keys, values):
 
 
 def _sub_rect(sub, T):
-    """Decode a sub-rectangle code ``depth | su << 4 | sv << 12`` (``su, sv`` in units of
-    ``2**-SUB_CODE_DEPTH``) into a :class:`SubRect` in leaf-local parameters."""
-    depth = sub & 0xF
+    """Decode a :func:`~mi_bezier.exact.layout.sub_code` into a :class:`SubRect` in
+    leaf-local parameters."""
+    depth = sub_depth(sub)
     unit = 1.0 / (1 << SUB_CODE_DEPTH)
-    return SubRect(depth=depth, a_u=T.Float((sub >> 4) & 0xFF) * unit,
-                   a_v=T.Float((sub >> 12) & 0xFF) * unit,
+    return SubRect(depth=depth, a_u=T.Float(sub_corner(sub, 0)) * unit,
+                   a_v=T.Float(sub_corner(sub, 1)) * unit,
                    side=T.Float(T.UInt32(1) << (SUB_CODE_DEPTH - depth)) * unit)
 
 
@@ -890,11 +888,10 @@ def _newton_step(qx, qy, u, v):
     inv = dr.select(ok, dr.rcp(det), 0.0)
     du = (Fx * Fvy - Fy * Fvx) * inv
     dv = (Fux * Fy - Fuy * Fx) * inv
-    # Damping: a step longer than the leaf is cut back, so a bad start cannot run away.
     step = _fmax(dr.abs(du), dr.abs(dv))
-    damp = dr.select(step > 0.5, 0.5 / step, 1.0)
-    u = _fmin(_fmax(u - du * damp, -0.5), 1.5)
-    v = _fmin(_fmax(v - dv * damp, -0.5), 1.5)
+    damp = dr.select(step > NEWTON_MAX_STEP, NEWTON_MAX_STEP / step, 1.0)
+    u = _fmin(_fmax(u - du * damp, -NEWTON_WINDOW), 1.0 + NEWTON_WINDOW)
+    v = _fmin(_fmax(v - dv * damp, -NEWTON_WINDOW), 1.0 + NEWTON_WINDOW)
     return u, v, step * damp
 
 
@@ -947,7 +944,7 @@ def _precondition(qx, qy):
     evx, evy = (qx[3] - qx[0]) + (qx[15] - qx[12]), (qy[3] - qy[0]) + (qy[15] - qy[12])
     det = eux * evy - euy * evx
     norm_u, norm_v = dr.fma(eux, eux, euy * euy), dr.fma(evx, evx, evy * evy)
-    regular = det * det > 1e-6 * norm_u * norm_v
+    regular = det * det > REGULAR_SINE2 * norm_u * norm_v
     # Adjugate rows (evy, -evx), (-euy, eux) over |e_u| |e_v|: entries of size ~1.
     s = dr.select(regular, dr.rsqrt(norm_u * norm_v), 0.0)
     y00 = dr.select(regular, evy * s, 1.0)

@@ -17,15 +17,16 @@ permutations by one stable partition of each (:func:`_split`: the positions of t
 of the right items, in order, by ``flatnonzero``; no float sort). The nodes' boxes are unions
 of their children's, computed bottom-up once the structure is known.
 
-(Grouping consecutive items along a Morton curve, an earlier scheme, made loose boxes wherever
-the curve jumps: on a 100k-patch terrain rays visited 2.5 times the nodes of a root-to-leaf
-path. Median splits, the scheme before this one, grouped a studio backdrop's three large
-patches with the teapot's: camera rays visited 7.4 nodes, now 4.5.)
+Cuts are priced rather than taken at the median or along a space-filling curve: a curve's
+jumps make loose boxes, and a median split groups a large patch with small ones, whose boxes
+every ray near the large one would then enter.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from .layout import EMPTY
 
 
 #: Levels of surface area splits beyond the depth of a balanced tree (``ceil(log4 N)``);
@@ -49,7 +50,7 @@ def top_tree(item_ref, item_lo, item_hi, box_min, box_max, first_id):
     from level ``ceil(log4 N) + SAH_EXTRA_LEVELS`` on at the median, the first
     ``ceil(n / 2)`` items going left), and each half again; the four parts are the children.
     A part of one item is that item, one of more items a node of the next level, an empty
-    part an :data:`~mi_bezier.exact.build.EMPTY` slot. A node of at most four items takes them
+    part an :data:`~mi_bezier.exact.layout.EMPTY` slot. A node of at most four items takes them
     directly: on the last level in their order of two median splits, in its first slots;
     beside larger nodes of its level, in the slots of two median halvings (two items: slots 0
     and 2). Node ids are breadth-first from ``first_id`` (the root), each level's nodes
@@ -72,8 +73,6 @@ def top_tree(item_ref, item_lo, item_hi, box_min, box_max, first_id):
         references, ``M`` nodes in id order (at most ``max(1, N - 1)``: every node but a
         root of fewer than two items has two children or more), and the number of levels.
     """
-    from .build import EMPTY          # not at the top: build.py may import this module
-
     item_ref = np.asarray(item_ref).astype(np.uint64, copy=False).reshape(-1)
     N = item_ref.size
     item_lo = np.asarray(item_lo, np.float32)
