@@ -286,9 +286,8 @@ class BezierShapeBase:
         call (on a thread of its own, so a first call inside a symbolic loop or a loader's
         thread pool works)."""
         if self._exact is None:
-            # The float64 world copy is read on the build's thread too: reading the
-            # parameter is not permitted inside a symbolic loop of the calling thread.
-            self._exact = build_apart(lambda: ExactIntersector(self.control_points_world))
+            # The float32 parameter's numpy view, read in world-space chunks by the build.
+            self._exact = build_apart(lambda: ExactIntersector(self.patch_source()))
         return self._exact
 
     def world_control_points(self, patch_index, active=True):

@@ -14,8 +14,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ...core.patch import normal_scale
-from ...core.patches import flat_buffer as patches_buffer, gather as gather_points
+from ...core.patches import gather as gather_points
 from ...exact import ExactIntersector
 from ...exact.kernel import STATISTICS
 from .. import records
@@ -70,9 +69,12 @@ class ExactGeometry:
         elif self.beziers:
             world = np.concatenate([s.control_points_world for s in self.beziers])
             self.exact = build_apart(lambda: ExactIntersector(world))
-            self.patches = ScenePatches(self.beziers, self.patch_offsets, world)
+            del world                      # the tree keeps the points, in float32
         if self.exact is not None:
             self.exact.prepare(dr.backend_v(mi.Float))  # upload before any tracing
+        if len(self.beziers) > 1:
+            self.patches = ScenePatches(self.beziers, self.patch_offsets,
+                                        self.exact.buffers(dr.backend_v(mi.Float)))
 
     def _generations(self):
         return tuple(s.generation for s in self.beziers)
@@ -127,14 +129,16 @@ class ScenePatches:
     Args:
         shapes: the Bézier shapes, in the order of ``offsets``.
         offsets: ``(len(shapes) + 1,)`` first global patch of each shape.
-        world: ``(offsets[-1], 4, 4, 3)`` their world-space control points, concatenated.
+        buffers: the :class:`~mi_bezier.exact.kernel.Buffers` of the scene's exact structure
+            on the variant's backend: its world-space control points and normal scales
+            (shared, not copied).
     """
 
-    def __init__(self, shapes, offsets, world):
+    def __init__(self, shapes, offsets, buffers):
         counts = np.diff(offsets)
         owner = np.repeat(np.arange(len(shapes)), counts).astype(np.uint32)
-        self._points = mi.Float(patches_buffer(world))
-        self._scale = mi.Float(normal_scale(world).astype(np.float32))
+        self._points = mi.Float(buffers.patch_cp)
+        self._scale = mi.Float(buffers.patch_scale)
         self._sign = mi.Float(np.repeat([s.normal_sign() for s in shapes], counts)
                               .astype(np.float32))
         self._owner = mi.UInt32(owner)
