@@ -443,3 +443,9 @@ def test12_built_from_chunks_without_a_float64_copy(variant_llvm_ad_rgb):
         assert array.ctypes.data % 64 == 0
         # Mapped, not copied: the device array reads the tree's own memory.
         assert getattr(B, name).numpy().ctypes.data == array.ctypes.data
+    # A shape builds the same tree from its float32 parameter, read in chunks.
+    shape = mi.load_dict({"type": "bezier", "to_world": mi.ScalarTransform4f(to_world.tolist()),
+                          "control_points": mi.TensorXf(cp32.ravel(), shape=cp32.shape)})
+    from_shape = shape.exact_intersector().tree
+    for name in build.DEVICE_ARRAYS:
+        np.testing.assert_array_equal(getattr(from_shape, name), getattr(whole, name))

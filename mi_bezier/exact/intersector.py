@@ -85,9 +85,9 @@ class ExactIntersector:
                 per name of :data:`~mi_bezier.exact.kernel.STATISTICS` (where the time goes).
             evaluate: evaluate the answer now, from a recorded kernel where possible (outside
                 symbolic code, on the main thread: see
-                :func:`~mi_bezier.exact.kernel.trace_evaluated`), which saves the ~18 ms of
-                tracing a call; ``False``: traced lazily into the caller's kernel (what an
-                integrator wants).
+                :func:`~mi_bezier.exact.kernel.trace_evaluated`), which skips tracing the
+                traversal in Python (a fixed cost per call); ``False``: traced lazily into the
+                caller's kernel (what an integrator wants).
 
         Returns:
             ``(valid, t, uv, patch_index)`` in the detached types of the rays' backend:

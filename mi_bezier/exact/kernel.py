@@ -20,7 +20,7 @@ only; it imports nothing from Mitsuba.
   coordinate is ``t``. The projected control points' bounding rectangle culls the leaf when it
   cannot contain the ray (convex hull), and so do two slabs normal to the leaf's own mean
   ``u`` and ``v`` directions (:func:`_separated`: the rectangle is loose for a leaf seen
-  edge-on, and those near-silhouette misses were most of the splits below). Newton starts
+  edge-on, where near-silhouette misses would otherwise be split). Newton starts
   from the intersection with the leaf's two corner triangles and runs damped steps (a few on
   every lane, then per lane until the step is below float32 rounding, at most
   :data:`NEWTON_STEPS`); a root is accepted when ``|F|`` is below a tolerance, its
@@ -428,7 +428,7 @@ def _no_rays(T, stats):
 #: Frozen traversals kept by :func:`trace_evaluated` (one per layout and kind of query; the
 #: least recently used is dropped), and recordings kept by each: Dr.Jit records again where
 #: it cannot prove a recording fits the inputs (rays mapped from numpy arrays of another
-#: alignment; rays made by Dr.Jit replay at any width).
+#: alignment, measured; rays made by Dr.Jit replay at any width).
 REPLAY_RECORDINGS = 16
 RECORDINGS_PER_KEY = 8
 _recorders = {}
@@ -439,8 +439,8 @@ def _recorder(layout, any_hit, with_stats):
     ``(arrays, o, d, maxt, active)`` returning ``(trace's result, counts)``.
 
     One frozen function per key, whose inputs are Dr.Jit arrays only: Dr.Jit 1.5's
-    :func:`drjit.freeze` can miss a change of the plain Python values among its inputs (a
-    changed ``bool`` after a tuple of them replays the other recording)."""
+    :func:`drjit.freeze` can miss a change of the plain Python values among its inputs
+    (measured: a changed ``bool`` after a tuple of them replayed the other recording)."""
     key = (layout, any_hit, with_stats)
     replay = _recorders.pop(key, None)
     if replay is None:

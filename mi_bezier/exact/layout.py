@@ -137,9 +137,10 @@ STACK_SPARE = 4
 #: share a compiled kernel.
 STACK_ROUNDING = 8
 #: The largest per-lane traversal stack (entries of 12 bytes, in the kernel's local memory);
-#: the build refuses a tree that would need more. Any tree the build makes fits: a quadtree
-#: of at most :data:`LEAF_CODE_DEPTH` levels under a top tree of at most about
-#: ``2 log4(N) + 7`` levels needs at most 192 entries for ``N`` up to ``2**30``.
+#: the build refuses a tree that would need more. Any tree the build makes fits: for ``N`` up
+#: to ``2**30`` patches, a top tree of at most ``2 ceil(log4 N) + 7`` levels (surface-area
+#: splits down to ``ceil(log4 N) + 6``, median splits below) over quadtrees of at most
+#: :data:`LEAF_CODE_DEPTH` levels needs at most 192 entries.
 MAX_STACK_SIZE = 256
 
 #: The unit roundoff of float32.

@@ -2,9 +2,8 @@
 
 A CPU kernel runs the traversal on packets of neighbouring lanes (8 on AVX2), and a packet
 takes as long as its slowest lane. Rays in random order (random origins and directions,
-shadow rays towards random directions) put unrelated rays in a packet: on the teapot only a
-third of the lanes of an incoherent packet were busy per descent step, against 84 % for
-camera rays in their rows (measured with the traversal statistics).
+shadow rays towards random directions) put unrelated rays in a packet, whose lanes then
+descend different paths and mostly wait for one another; camera rays in their rows do not.
 
 :func:`coherent_order` sorts such rays by a Morton code of their origin's cell in the rays'
 bounding box and of their direction's cell in the octahedral map (a stable radix sort,
@@ -80,9 +79,9 @@ def scatters_masked(T, width) -> bool:
     """Whether Dr.Jit masks scatters to a wavefront of ``width`` here: in the body of an
     evaluated loop or conditional it pushes the active lanes onto its mask stack, and a
     scatter from an inactive lane does not happen. The answers of reordered rays go back to
-    the caller's order by such a scatter, so reordering must not happen there (measured: the
-    unwritten entries of that inverse permutation made out-of-range gathers, and the process
-    crashed). One scatter of ``width`` ones, counted."""
+    the caller's order by such a scatter, so reordering must not happen there (the unwritten
+    entries of that inverse permutation would make out-of-range gathers, which crash the
+    process). One scatter of ``width`` ones, counted."""
     probe = dr.zeros(T.UInt32, width)
     dr.scatter(probe, T.UInt32(1), dr.arange(T.UInt32, width))
     return dr.count(probe == 0)[0] > 0
@@ -114,8 +113,8 @@ def coherent_order(T, o, d, active):
 def sort_keys(T, key):
     """The stable order of ``key`` (``UInt32`` below ``2**(5 * ORDER_BITS)``): two radix
     passes of Dr.Jit's stable ``block_mkperm`` over the key's bits (``drjit.argsort``, which
-    it uses too, makes three over all 32 bits: 5.9 against 3.7 ms for 512² keys), or
-    ``drjit.argsort`` where a Dr.Jit release has no such pass."""
+    it uses too, makes three over all 32 bits), or ``drjit.argsort`` where a Dr.Jit release
+    has no such pass."""
     mkperm = getattr(getattr(dr, "detail", None), "block_mkperm", None)
     if mkperm is None:
         return dr.argsort(key)
