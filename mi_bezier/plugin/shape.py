@@ -535,6 +535,8 @@ def _read_only_buffers(callback):
 
 def _buffer_parameters(mesh):
     """``mi.traverse(mesh)`` with the mesh buffers writable (for the shape's own writes)."""
+    if not is_bezier(mesh):
+        return mi.traverse(mesh)
     mesh._writing_buffers = True
     try:
         return mi.traverse(mesh)
