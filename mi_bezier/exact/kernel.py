@@ -156,23 +156,19 @@ class Buffers:
         #: its leaves' ``curvature`` over ``NEWTON_FLATNESS`` (leaves grow like the flatness),
         #: so the smallest sub-leaves are as small as a ``NEWTON_FLATNESS`` tree's and nearest
         #: roots at grazing rays and folds are resolved as finely; the stack grows by the
-        #: pushes of the extra levels.
-        extra = int(np.ceil(np.log2(max(tree.curvature, NEWTON_FLATNESS) / NEWTON_FLATNESS)
-                            - 1e-9))
-        self.max_sub_depth = min(SUB_CODE_DEPTH, MAX_SUB_DEPTH + extra)
+        #: pushes of the extra levels. ``refine``: whether leaves may be too curved for
+        #: Newton (a coarse tree), refined per ray.
+        self.max_sub_depth, self.refine, tolerance_side = leaf_step_parameters(tree)
         #: Rounded up to a multiple of :data:`STACK_ROUNDING`, so that trees of about the same
         #: depth share a kernel.
         stack_size = tree.stack_size + 4 * (self.max_sub_depth - MAX_SUB_DEPTH)
         self.stack_size = -(-stack_size // STACK_ROUNDING) * STACK_ROUNDING
-        #: Whether leaves may be too curved for Newton (a coarse tree), refined per ray.
-        self.refine = tree.curvature > NEWTON_FLATNESS
         #: Values of one tree that would otherwise be literals in the kernel's code (one
         #: kernel compiled per tree, 0.7 s each, and a recording each): ``UInt32`` words read
         #: by the kernel, the root node (:attr:`root`) and the bits of :attr:`tolerance_side`.
         #: A 16-word array made from numpy (not a width-1 one, which Dr.Jit would make a
         #: literal, nor an evaluated one: the buffers may be first uploaded inside a symbolic
         #: loop).
-        tolerance_side = min(1.0, NEWTON_FLATNESS / max(tree.curvature, 1e-30))
         constants = np.zeros(16, np.uint32)
         constants[0] = tree.root
         constants[1] = np.array([tolerance_side], np.float32).view(np.uint32)[0]
@@ -220,6 +216,15 @@ class Buffers:
         for name, array in zip(cls.ARRAYS, arrays):
             setattr(other, name, array)
         return other
+
+
+def leaf_step_parameters(tree: Tree) -> tuple:
+    """The per-tree values of the leaf step: ``(max_sub_depth, refine, tolerance_side)``, as
+    :class:`Buffers` holds them (see there); also what the native core is built with."""
+    extra = int(np.ceil(np.log2(max(tree.curvature, NEWTON_FLATNESS) / NEWTON_FLATNESS)
+                        - 1e-9))
+    return (min(SUB_CODE_DEPTH, MAX_SUB_DEPTH + extra), bool(tree.curvature > NEWTON_FLATNESS),
+            min(1.0, NEWTON_FLATNESS / max(tree.curvature, 1e-30)))
 
 
 def _aligned(array):

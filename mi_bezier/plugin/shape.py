@@ -29,7 +29,9 @@ from .variants import is_instance, variant_class
 
 #: Properties the plugin reads itself; Mitsuba's ``Mesh`` base reads the rest of the shape's.
 _OWN_PROPERTIES = {"filename": str, "bpt": str, "control_points": None, "max_error": float,
-                   "time": float, "retessellate": bool}
+                   "time": float, "retessellate": bool, "backend": str}
+#: Values of the ``backend`` parameter (:func:`register`).
+BACKENDS = ("mesh", "exact")
 #: The face attribute holding each triangle's patch index (as a float).
 PATCH_ATTRIBUTE = "face_patch_index"
 _BASE_PROPERTIES = {"to_world": None, "flip_normals": bool}
@@ -117,13 +119,7 @@ class BezierShapeBase:
         self._source_name = self._where
         self._check_properties(props)
         self.patch_groups = {}
-        to_world = props.get("to_world", None)
-        matrix = np.array(to_world.matrix, dtype=np.float64) if to_world is not None \
-            else np.eye(4)
-        if not np.isfinite(matrix).all():
-            raise ValueError(f"{self._where}: to_world is not finite")
-        if not np.allclose(matrix[3], [0, 0, 0, 1]):
-            raise ValueError(f"{self._where}: to_world must be affine (no projection)")
+        matrix = world_matrix(props, self._where)
         max_error = props.get("max_error", None)
         if max_error is not None and not 0.0 < max_error < np.inf:
             raise ValueError(f"{self._where}: max_error must be a positive finite number, "
@@ -457,6 +453,19 @@ class BezierShapeBase:
                 f"max_error={tessellation.max_error:.3g}]")
 
 
+def world_matrix(props, where: str) -> np.ndarray:
+    """The shape's ``to_world`` as a checked ``(4, 4)`` float64 affine matrix (identity if
+    absent)."""
+    to_world = props.get("to_world", None)
+    matrix = np.array(to_world.matrix, dtype=np.float64) if to_world is not None \
+        else np.eye(4)
+    if not np.isfinite(matrix).all():
+        raise ValueError(f"{where}: to_world is not finite")
+    if not np.allclose(matrix[3], [0, 0, 0, 1]):
+        raise ValueError(f"{where}: to_world must be affine (no projection)")
+    return matrix
+
+
 def build_apart(build):
     """Run ``build()`` on a thread of its own and return its result.
 
@@ -558,11 +567,42 @@ def is_bezier(shape) -> bool:
 
 
 def register() -> None:
-    """Register the ``bezier`` shape plugin in the current variant."""
+    """Register the ``bezier`` shape plugin in the current variant.
+
+    Its ``backend`` parameter (default ``"mesh"``) picks the mesh subclass or, with
+    ``"exact"``, the native exact shape (:func:`~mi_bezier.plugin.native.exact_shape`), which
+    falls back to the mesh with one warning where the native core is unavailable.
+    """
     # No LLVM check here: Mitsuba swallows exceptions of variant callbacks. The shape's
     # constructor checks, so loading a scene reports an unusable LLVM clearly.
     cls = shape_class()
-    mi.register_shape("bezier", lambda props: cls(props))
+    mi.register_shape("bezier", lambda props: _create(cls, props))
+
+
+class _Reader:
+    """The mesh backend's input methods without a mesh, for the exact backend."""
+
+    _check_properties = BezierShapeBase._check_properties
+    _read_patches = BezierShapeBase._read_patches
+    _checked_bounds = BezierShapeBase._checked_bounds
+
+    def __init__(self, props):
+        self._where = f"bezier shape '{props.id()}'" if props.id() else "bezier shape"
+        self._source_name = self._where
+        self.patch_groups = {}
+
+
+def _create(cls, props):
+    backend = props.get("backend", "mesh")
+    reader = _Reader(props)
+    if backend not in BACKENDS:
+        raise ValueError(f"{reader._where}: backend must be one of {', '.join(BACKENDS)}, "
+                         f"got '{backend}'")
+    if backend == "mesh":
+        return cls(props)
+    _llvm.check_loaded(mi.variant())
+    from . import native  # noqa: PLC0415  (native builds on this module)
+    return native.exact_shape(props, cls, reader)
 
 
 __all__ = ["BezierShapeBase", "fill_mesh_buffers", "is_bezier", "plain_mesh", "register",

@@ -1,0 +1,280 @@
+"""The native exact core: its library, its registration, and the ``bezier`` shapes built on it.
+
+``pip install`` compiles ``native/bezier_native.cpp`` against the installed Mitsuba wheel into
+``_bezier_native<EXT_SUFFIX>`` beside this module, with a build record (``_bezier_native.json``:
+the mitsuba and drjit versions compiled against, the variants, or why the build failed). This
+module loads it with ``ctypes`` after ``import mitsuba`` (the plugin manager it registers with
+is libmitsuba's own) and registers the native plugin ``bezier_native`` per variant.
+
+A ``bezier`` shape with ``backend="exact"`` (:func:`exact_shape`) reads its patches like the mesh
+backend, builds the certified leaf bound (:func:`~mi_bezier.exact.build.build_tree`) and hands
+the world-space float32 patches, the leaves and the exact kernel's constants
+(:func:`native_properties`) to the native shape: one Embree user primitive per leaf, the Dr.Jit
+kernel's leaf step in C++. Mitsuba's own integrators then see the exact surface. Where the core
+is not available (not built, another mitsuba version, a cuda variant), the shape falls back to
+the mesh backend with one warning saying why and what to do.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import sysconfig
+import threading
+import warnings
+from pathlib import Path
+
+import drjit as dr
+import numpy as np
+
+import mitsuba as mi
+
+from ..core import patch as patch_math
+from ..core import patches
+from ..exact import build as exact_build
+from ..exact import kernel as exact_kernel
+
+#: The library's file name without its suffix, and the native plugin's name.
+LIBRARY_NAME = "_bezier_native"
+PLUGIN_NAME = "bezier_native"
+#: What a user does to get the native core.
+REBUILD_HINT = ("reinstall mi_bezier with a C++17 compiler present (pip install -e '.[test]' "
+                "or pip install . in the clone; `make env`), in the environment that runs it")
+
+
+class NativeCore:
+    """The loaded library and the variants its plugin is registered in.
+
+    Attributes:
+        path: the library file.
+        record: the build record (dict).
+        variants: the variants it was compiled for.
+    """
+
+    def __init__(self, path: Path, record: dict, library):
+        self.path, self.record, self._library = path, record, library
+        self.variants = tuple(record["variants"])
+        self._registered = set()
+
+    def register(self, variant: str) -> bool:
+        """Register ``bezier_native`` in ``variant`` (once); whether the variant has it."""
+        if variant not in self.variants:
+            return False
+        if variant not in self._registered:
+            entry = getattr(self._library, f"mi_bezier_register_{variant}")
+            entry.restype, entry.argtypes = ctypes.c_int, [ctypes.c_char_p, ctypes.c_size_t]
+            error = ctypes.create_string_buffer(1024)
+            if entry(error, len(error)) != 0:
+                raise RuntimeError(f"registering the native bezier core in {variant} failed: "
+                                   f"{error.value.decode(errors='replace')}")
+            self._registered.add(variant)
+        return True
+
+
+_lock = threading.Lock()
+_state = {"core": None, "reason": None, "loaded": False, "warned": False}
+
+
+def library_path() -> Path:
+    """Where the build puts the library."""
+    return Path(__file__).with_name(LIBRARY_NAME + sysconfig.get_config_var("EXT_SUFFIX"))
+
+
+def record_path() -> Path:
+    """Where the build puts its record."""
+    return Path(__file__).with_name(LIBRARY_NAME + ".json")
+
+
+def load() -> NativeCore | None:
+    """The native core, loaded at the first call; ``None`` where it cannot be (see
+    :func:`unavailable_reason`)."""
+    with _lock:
+        if not _state["loaded"]:
+            try:
+                _state["core"] = _load(library_path(), record_path())
+            except _Unavailable as e:
+                _state["reason"] = str(e)
+            _state["loaded"] = True
+        return _state["core"]
+
+
+def unavailable_reason() -> str | None:
+    """Why the native core is not loaded (a sentence with what to do), or ``None``."""
+    load()
+    return _state["reason"]
+
+
+def reset() -> None:
+    """Forget the loaded state (the next :func:`load` looks again; for tests). A library
+    already loaded stays registered with Mitsuba."""
+    with _lock:
+        _state.update(core=None, reason=None, loaded=False, warned=False)
+
+
+class _Unavailable(Exception):
+    pass
+
+
+def _load(path: Path, record_file: Path) -> NativeCore:
+    if not record_file.exists():
+        raise _Unavailable(f"the native exact core was not built (no build record "
+                           f"{record_file.name} beside {Path(__file__).name}): {REBUILD_HINT}")
+    try:
+        record = json.loads(record_file.read_text())
+    except (OSError, ValueError) as e:
+        raise _Unavailable(f"the native core's build record {record_file} is unreadable ({e}): "
+                           f"{REBUILD_HINT}") from None
+    if record.get("error"):
+        raise _Unavailable(f"the native exact core failed to build at install "
+                           f"({record['error'].strip().splitlines()[0]}): {REBUILD_HINT}")
+    running = (mi.__version__, dr.__version__)
+    built = (record.get("mitsuba"), record.get("drjit"))
+    if built != running:
+        raise _Unavailable(f"the native exact core was compiled against mitsuba {built[0]} / "
+                           f"drjit {built[1]}, but this process runs mitsuba {running[0]} / "
+                           f"drjit {running[1]} (a native shape is tied to one exact mitsuba "
+                           f"version): {REBUILD_HINT}")
+    if not path.exists():
+        raise _Unavailable(f"the native exact core's library {path} is missing: {REBUILD_HINT}")
+    try:
+        library = ctypes.CDLL(str(path))
+        versions = library.mi_bezier_native_versions
+        versions.restype = ctypes.c_char_p
+        compiled = tuple(versions().decode().split())
+    except (OSError, AttributeError) as e:
+        raise _Unavailable(f"the native exact core {path.name} cannot be loaded ({e}): "
+                           f"{REBUILD_HINT}") from None
+    if compiled != running:
+        raise _Unavailable(f"the native exact core's headers were mitsuba {compiled[0]} / "
+                           f"drjit {compiled[1]}, this process runs mitsuba {running[0]} / "
+                           f"drjit {running[1]}: {REBUILD_HINT}")
+    return NativeCore(path, record, library)
+
+
+def register(variant: str | None = None) -> bool:
+    """Register the native plugin in ``variant`` (default: the current one); whether it is
+    available there."""
+    variant = variant or mi.variant()
+    core = load()
+    return bool(core and variant and core.register(variant))
+
+
+def fallback_reason(variant: str) -> str | None:
+    """Why ``backend="exact"`` cannot use the native core in ``variant``, or ``None``."""
+    reason = unavailable_reason()
+    if reason:
+        return reason
+    if variant.startswith("cuda_"):
+        return ("no out-of-tree shape runs on cuda variants (OptiX's intersection programs "
+                "are compiled into libmitsuba); the exact kernel there is the exact_path / "
+                "exact_aov integrators'")
+    if not register(variant):
+        return (f"the native exact core was not compiled for {variant} (it has "
+                f"{', '.join(load().variants)}; set MI_BEZIER_NATIVE_VARIANTS at install to "
+                f"add it)")
+    return None
+
+
+def warn_fallback(reason: str) -> None:
+    """The one warning of a process whose ``bezier`` shapes fall back to the mesh backend."""
+    with _lock:
+        if _state["warned"]:
+            return
+        _state["warned"] = True
+    warnings.warn(f"bezier shape: backend='exact' is unavailable, using the mesh backend "
+                  f"instead: {reason}", RuntimeWarning, stacklevel=3)
+
+
+# ---- The exact shape ----
+
+def exact_shape(props, mesh_class, reader):
+    """A ``bezier`` shape on the native core, or ``mesh_class(props)`` (with
+    :func:`warn_fallback`) where that is unavailable.
+
+    Args:
+        props: the ``bezier`` plugin's ``mi.Properties``.
+        mesh_class: the mesh backend's shape class.
+        reader: an object with the mesh backend's input methods (``_check_properties``,
+            ``_read_patches``, ``_checked_bounds``) and the names they use (``_where``,
+            ``_source_name``, ``patch_groups``).
+
+    Raises:
+        ValueError: what the mesh backend refuses, and what the exact shape cannot do yet
+            (an area emitter or a sensor on it), naming ``backend="mesh"``.
+    """
+    reason = fallback_reason(mi.variant())
+    if reason:
+        warn_fallback(reason)
+        return mesh_class(props)
+    from .shape import build_apart, world_matrix  # noqa: PLC0415  (shape imports this module)
+    reader._check_properties(props)
+    for key in props.keys():
+        value = props[key]
+        if isinstance(value, (mi.Emitter, mi.Sensor)):
+            raise ValueError(f"{reader._where}: an {type(value).__name__.lower()} on a "
+                             "backend='exact' shape is not implemented yet; use "
+                             "backend=\"mesh\" for this shape")
+    matrix = world_matrix(props, reader._where)
+    tensor = reader._read_patches(props)
+    source = patches.source(dr.detach(tensor), reader._where, to_world=matrix)
+    reader._checked_bounds(source)
+    world = source.world()
+    tree = build_apart(lambda: exact_build.build_tree(world))
+    native = mi.Properties(PLUGIN_NAME)
+    if props.id():
+        native.set_id(props.id())
+    for key in props.keys():
+        if isinstance(props[key], mi.Object):
+            native[key] = props[key]         # bsdf, interior, exterior
+    native["flip_normals"] = bool(props.get("flip_normals", False))
+    for key, value in native_properties(tree, world).items():
+        native[key] = value
+    return mi.PluginManager.instance().create_object(native)
+
+
+def native_properties(tree, world) -> dict:
+    """What the native shape is built from: the tree's world-space float32 patches, the
+    per-patch normal scale, the leaves, and the exact kernel's constants (``kernel_*``), so
+    that C++ restates none of them.
+
+    The one consumer of the tree's leaf records (``patch``, ``depth``, ``u0``, ``v0``, the
+    side ``2**-depth`` and the bounding-box diagonal).
+
+    Args:
+        tree: the :class:`~mi_bezier.exact.build.Tree`.
+        world: its ``(N, 4, 4, 3)`` float64 world-space control points.
+    """
+    N = world.shape[0]
+    leaves = tree.leaves
+    side = np.ldexp(1.0, -leaves.depth.astype(np.int64))
+    cells = np.stack([leaves.uv_min[:, 0] / exact_build.UV_SCALE,
+                      leaves.uv_min[:, 1] / exact_build.UV_SCALE, side,
+                      tree.leaf_diagonal.astype(np.float64)], axis=1).astype(np.float32)
+    scale = np.concatenate([patch_math.normal_scale(world[k:k + 65536])
+                            for k in range(0, N, 65536)]).astype(np.float32)
+    max_sub_depth, refine, tolerance_side = exact_kernel.leaf_step_parameters(tree)
+    return {
+        "patches": mi.TensorXf(tree.patch_cp, shape=(N, 4, 4, 3)),
+        "normal_scale": mi.TensorXf(scale),
+        "leaf_patch": mi.TensorXu(np.ascontiguousarray(tree.leaf_patch, dtype=np.uint32)),
+        "leaf_cells": mi.TensorXf(cells.reshape(-1), shape=cells.shape),
+        "kernel_newton_steps": exact_kernel.NEWTON_STEPS,
+        "kernel_newton_fixed_steps": exact_kernel.NEWTON_FIXED_STEPS,
+        "kernel_newton_converged": exact_kernel.NEWTON_CONVERGED,
+        "kernel_newton_settled": exact_kernel.NEWTON_SETTLED,
+        "kernel_interior_margin": exact_kernel.INTERIOR_MARGIN,
+        "kernel_border_margin": exact_kernel.BORDER_MARGIN,
+        "kernel_residual_relative": exact_kernel.RESIDUAL_RELATIVE,
+        "kernel_residual_rounding": exact_kernel.RESIDUAL_ROUNDING,
+        "kernel_sub_code_depth": exact_kernel.SUB_CODE_DEPTH,
+        "kernel_newton_flatness": exact_build.NEWTON_FLATNESS,
+        "kernel_degenerate_relative": patch_math.DEGENERATE_RELATIVE,
+        "kernel_max_sub_depth": max_sub_depth,
+        "kernel_refine": refine,
+        "kernel_tolerance_side": float(tolerance_side),
+    }
+
+
+__all__ = ["NativeCore", "exact_shape", "fallback_reason", "library_path", "load",
+           "native_properties", "record_path", "register", "unavailable_reason",
+           "warn_fallback"]
