@@ -421,12 +421,23 @@ template <typename V> inline RayFrame<V> ray_frame(const V o[3], const V d[3], c
     return r;
 }
 
-/// The net cp (16 world-space points, xyz) in the ray frame.
-template <typename V> inline Net<V> project(const float *cp, const RayFrame<V> &ray) {
+/// Floats of a leaf's net as the shape stores it (see project()).
+constexpr int NET_FLOATS = 51;
+
+/**
+ * A leaf's net in the ray frame. The net is stored as an anchor point A (a float32 world
+ * point, xyz) and the 16 control points' offsets from it (xyz each): the points relative to
+ * the ray's origin, (A - o) + offset, are then rounded relative to their distance from the
+ * origin, as the Dr.Jit kernel's (P - o) are, not to the magnitude of world coordinates (a
+ * model far from the world's origin would lose its shape in float32 world coordinates).
+ */
+template <typename V> inline Net<V> project(const float *net, const RayFrame<V> &ray) {
     Net<V> q;
+    V base[3] = { V(net[0]) - ray.o[0], V(net[1]) - ray.o[1], V(net[2]) - ray.o[2] };
+    const float *cp = net + 3;
     for (int m = 0; m < 16; ++m) {
-        V r0 = V(cp[3 * m]) - ray.o[0], r1 = V(cp[3 * m + 1]) - ray.o[1],
-          r2 = V(cp[3 * m + 2]) - ray.o[2];
+        V r0 = base[0] + V(cp[3 * m]), r1 = base[1] + V(cp[3 * m + 1]),
+          r2 = base[2] + V(cp[3 * m + 2]);
         q.x[m] = vfma(r0, ray.n1[0], vfma(r1, ray.n1[1], r2 * ray.n1[2]));
         q.y[m] = vfma(r0, ray.n2[0], vfma(r1, ray.n2[1], r2 * ray.n2[2]));
         q.z[m] = vfma(r0, ray.d[0], vfma(r1, ray.d[1], r2 * ray.d[2]));

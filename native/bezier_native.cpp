@@ -113,12 +113,12 @@ public:
         m_cp_host = std::move(cp);
         m_leaves.resize(L);
         m_leaf_boxes.resize(L);
-        m_leaf_nets.resize(48 * L);
+        m_leaf_nets.resize(mi_bezier::NET_FLOATS * L);
         for (size_t k = 0; k < L; ++k) {
             if (lp[k] >= N)
                 Throw("bezier_native: leaf %zu names patch %u of %zu", k, lp[k], N);
             m_leaves[k] = { lp[k], cell[4 * k], cell[4 * k + 1], cell[4 * k + 2], cell[4 * k + 3] };
-            m_leaf_boxes[k] = leaf_net(m_leaves[k], &m_leaf_nets[48 * k]);
+            m_leaf_boxes[k] = leaf_net(m_leaves[k], &m_leaf_nets[mi_bezier::NET_FLOATS * k]);
             m_bbox.expand(m_leaf_boxes[k]);
         }
         // The records' buffers (differentiable types; detached in this slice).
@@ -286,8 +286,8 @@ private:
         return out;
     }
 
-    /// The leaf's world-space control points (float64 de Casteljau of the float32 patch,
-    /// rounded to float32) into `net`, and its box: their hull, padded outwards so that
+    /// The leaf's control points (float64 de Casteljau of the float32 patch) into `net` as
+    /// mi_bezier::project() reads them, and its box: their hull, padded outwards so that
     /// float32 rounding in Embree's box test never drops it.
     ScalarBoundingBox3f leaf_net(const mi_bezier::Leaf &leaf, float *net) const {
         const float *cp = &m_cp_host[48 * (size_t) leaf.patch];
@@ -313,8 +313,10 @@ private:
                 restrict(q[c] + 4 * i, 1, a_v, b_v);
             for (int j = 0; j < 4; ++j)
                 restrict(q[c] + j, 4, a_u, b_u);
+            // The anchor and the offsets of mi_bezier::project().
+            net[c] = (float) q[c][0];
             for (int m = 0; m < 16; ++m)
-                net[3 * m + c] = (float) q[c][m];
+                net[3 + 3 * m + c] = (float) (q[c][m] - (double) net[c]);
             lo[c] = hi[c] = q[c][0];
             for (int m = 1; m < 16; ++m) {
                 lo[c] = std::min(lo[c], q[c][m]);
@@ -343,7 +345,7 @@ private:
               bool any_hit) const {
         using V = FloatP;
         const mi_bezier::Leaf &leaf = m_leaves[prim_index];
-        const float *net = &m_leaf_nets[48 * (size_t) prim_index];
+        const float *net = &m_leaf_nets[mi_bezier::NET_FLOATS * (size_t) prim_index];
         V o[3] = { ray.o.x(), ray.o.y(), ray.o.z() }, d[3] = { ray.d.x(), ray.d.y(), ray.d.z() };
         V maxt(ray.maxt);
         mi_bezier::RayFrame<V> frame = mi_bezier::ray_frame(o, d, maxt);
@@ -486,8 +488,8 @@ private:
     std::vector<mi_bezier::Leaf> m_leaves;
     std::vector<ScalarBoundingBox3f> m_leaf_boxes;
     std::vector<float> m_cp_host;
-    /// Each leaf's 16 world-space control points (48 floats): Embree visits leaves, and a
-    /// leaf's net is then projected, never restricted from its patch's.
+    /// Each leaf's net (mi_bezier::NET_FLOATS floats, see mi_bezier::project()): Embree
+    /// visits leaves, and a leaf's net is projected, never restricted from its patch's.
     std::vector<float> m_leaf_nets;
     ScalarBoundingBox3f m_bbox;
     FloatStorage m_cp, m_normal_scale;

@@ -1,0 +1,441 @@
+"""The native exact core (``backend="exact"``) against independent truth.
+
+- the float64 numpy reference (``tests/reference.py``) on the rays of ``test_intersect.py``:
+  the teapot, a fold, poles, seams, tiny and huge teapots, a teapot far from the origin,
+  grazing rays; on fine and coarse leaf bounds;
+- the Dr.Jit exact kernel (:class:`~mi_bezier.exact.ExactIntersector`) on the same rays: one
+  truth for both exact kernels (hit/miss, patch, ``t``, ``(u, v)``);
+- the patch itself at the hit (``reference.evaluate``) for the records;
+- Mitsuba's own ``aov`` and ``path`` integrators on the native shape against ``exact_aov`` /
+  ``exact_path`` (and the mesh backend in ``scalar_rgb``, which has no Dr.Jit kernel);
+- the fallback: a missing or mismatched build gives one warning and a working mesh shape.
+
+The core is compiled at install (``make env``): where a C++ compiler is on the ``PATH`` and
+the core did not load, :func:`test01_core_is_built` fails; the other tests skip then.
+"""
+
+import functools
+import json
+import os
+import shutil
+import sys
+import warnings
+
+import numpy as np
+import pytest
+
+import mi_bezier  # noqa: F401  (selects a working libLLVM before Mitsuba starts)
+import drjit as dr
+import mitsuba as mi
+
+sys.path.insert(0, os.path.dirname(__file__))
+import reference  # noqa: E402
+from test_intersect import (camera_rays, compare, diagonal, elevate_to_cubic,  # noqa: E402
+                            parabolic_patch, teapot, trace)
+
+from mi_bezier.exact import ExactIntersector  # noqa: E402
+from mi_bezier.exact.build import COARSE_FLATNESS, NEWTON_FLATNESS, build_tree  # noqa: E402
+from mi_bezier.plugin import native  # noqa: E402
+from mi_bezier.plugin.shape import is_bezier  # noqa: E402
+
+FLATNESS = pytest.mark.parametrize("leaf_flatness", [NEWTON_FLATNESS, COARSE_FLATNESS],
+                                   ids=["fine", "coarse"])
+
+
+def compiler():
+    return next((shutil.which(c) for c in ("c++", "g++", "clang++") if shutil.which(c)), None)
+
+
+needs_core = pytest.mark.skipif(native.load() is None,
+                                reason=f"native core not loaded: {native.unavailable_reason()}")
+
+
+@pytest.fixture(autouse=True)
+def llvm(request):
+    if "variant_scalar_rgb" not in request.fixturenames:
+        mi.set_variant("llvm_ad_rgb")
+    yield
+
+
+class NativeIntersector:
+    """The native shape of world-space control points ``cp`` (a leaf bound of
+    ``leaf_flatness``) in a scene, answering like :class:`ExactIntersector`."""
+
+    def __init__(self, cp, leaf_flatness=None, **props):
+        assert native.register(mi.variant())
+        properties = mi.Properties(native.PLUGIN_NAME)
+        for key, value in {**native.native_properties(build_tree(cp, leaf_flatness), cp),
+                           **props}.items():
+            properties[key] = value
+        self.shape = mi.PluginManager.instance().create_object(properties)
+        self.scene = mi.load_dict({"type": "scene", "s": self.shape})
+
+    def intersect(self, ray):
+        si = self.scene.ray_intersect(ray)
+        return si.is_valid(), si.t, si.uv, si.prim_index
+
+    def test(self, ray):
+        return self.scene.ray_test(ray)
+
+
+def teapot_shape(**extra):
+    return {"type": "bezier", "filename": reference_teapot(), "backend": "exact", **extra}
+
+
+def reference_teapot():
+    from test_intersect import TEAPOT
+    return TEAPOT
+
+
+# ---- The build ----
+
+def test01_core_is_built():
+    """`make env` compiled the core for every scalar and LLVM variant of the wheel."""
+    if compiler() is None:
+        pytest.skip("no C++ compiler on the PATH: the install could not build the native core")
+    assert native.load() is not None, native.unavailable_reason()
+    built = set(native.load().variants)
+    wanted = {v for v in mi.variants() if v.startswith(("scalar_", "llvm_"))}
+    assert wanted <= built or os.environ.get("MI_BEZIER_NATIVE_VARIANTS"), wanted - built
+
+
+# ---- One truth: the reference and the Dr.Jit kernel ----
+
+def folded_patch():
+    net = np.zeros((4, 2, 3))
+    for i, (x, z) in enumerate(zip([0.0, 2.2, -1.2, 1.0], [0.0, 0.0, 1.0, 1.0])):
+        for j in range(2):
+            net[i, j] = [x, j, z]
+    return elevate_to_cubic(net)[None]
+
+
+def pole_rays(cp, count=150, seed=8):
+    poles = [edge[0] for P in cp for edge in (P[0, :], P[3, :], P[:, 0], P[:, 3])
+             if np.allclose(edge, edge[0])]
+    poles = np.unique(np.round(np.array(poles), 9), axis=0)
+    rng = np.random.default_rng(seed)
+    w = rng.normal(size=(len(poles), count, 3))
+    w /= np.linalg.norm(w, axis=2, keepdims=True)
+    o = poles[:, None] + 4.0 * w
+    d = poles[:, None] + rng.normal(size=w.shape) * 1e-3 - o
+    return o.reshape(-1, 3), d.reshape(-1, 3)
+
+
+def seam_rays(cp, seed=7):
+    """Rays at 0-80 degrees from the normal aimed at points of every patch's four edges."""
+    s = np.linspace(0.05, 0.95, 7)
+    u = np.concatenate([np.zeros(7), np.ones(7), s, s])
+    v = np.concatenate([s, s, np.zeros(7), np.ones(7)])
+    P = np.repeat(cp, len(u), axis=0)
+    S, S_u, S_v = reference.evaluate(P, np.tile(u, len(cp)), np.tile(v, len(cp)))
+    n = np.cross(S_u, S_v)
+    keep = np.linalg.norm(n, axis=1) > 1e-9
+    S, n = S[keep], n[keep] / np.linalg.norm(n[keep], axis=1, keepdims=True)
+    rng = np.random.default_rng(seed)
+    o, d = [], []
+    for angle in np.radians([0, 30, 60, 80]):
+        w = rng.normal(size=S.shape)
+        w -= np.sum(w * n, 1, keepdims=True) * n
+        w /= np.linalg.norm(w, axis=1, keepdims=True)
+        back = -n * np.cos(angle) + w * np.sin(angle)
+        o.append(S + 1e-2 * back)
+        d.append(-back)
+    return np.concatenate(o), np.concatenate(d)
+
+
+def grazing_rays(n=3000, seed=10):
+    rng = np.random.default_rng(seed)
+    x0 = rng.uniform(-0.9, 0.9, n)
+    offset = rng.choice([-1, 1], n) * 10 ** rng.uniform(-4, -2, n)
+    slope = 2 * x0
+    d = np.stack([np.ones(n), np.zeros(n), slope], 1)
+    o = np.stack([x0 - 2, rng.uniform(0.05, 0.95, n), x0 ** 2 - 2 * slope + offset], 1)
+    return o, d
+
+
+def _scaled(scale, shift):
+    def make():
+        cp = (teapot() * scale + shift).astype(np.float32).astype(np.float64)
+        o, d = (a.astype(np.float32).astype(np.float64) for a in camera_rays(cp, 1500, 11))
+        return cp, o, d
+    return make
+
+
+#: name: () -> (control points, origins, directions).
+CASES = {
+    "teapot": lambda: (teapot(), *camera_rays(teapot(), 4000, 6)),
+    "fold": lambda: (folded_patch(), *camera_rays(folded_patch(), 2000, 5)),
+    "poles": lambda: (teapot(), *pole_rays(teapot())),
+    "seams": lambda: (teapot(), *seam_rays(teapot())),
+    "tiny": _scaled(1e-3, 0.0),
+    "huge": _scaled(1e4, 0.0),
+    "far": _scaled(1.0, 1e5),
+    "grazing": lambda: (parabolic_patch(), *grazing_rays()),
+}
+
+
+@functools.lru_cache(maxsize=None)
+def case_rays(case):
+    """The rays of a case and the reference's answers (computed once per session)."""
+    cp, o, d = CASES[case]()
+    return cp, o, d, reference.intersect(cp, o, d)
+
+
+@needs_core
+@FLATNESS
+@pytest.mark.parametrize("case", list(CASES))
+def test02_agrees_with_the_reference(case, leaf_flatness):
+    cp, o, d, ref = case_rays(case)
+    X = NativeIntersector(cp, leaf_flatness)
+    valid, t, uv, index = trace(X, o, d)
+    compare(f"native {case}", cp, o, d, valid, t, ref, max_rel_dt=2e-4, max_bad_fraction=0.0,
+            excuse_grazing=0.01)
+    if case == "seams":
+        assert valid.all()      # either side of a shared edge is right
+    elif case != "poles":       # at a pole every u (or v) is the same point
+        hits = valid & ref["hit"]
+        assert np.mean(index[hits] == ref["patch"][hits]) > 0.99
+        both = hits & (index == ref["patch"])
+        assert np.abs(uv[both] - np.stack([ref["u"], ref["v"]], 1)[both]).max() < 1e-3
+
+
+@needs_core
+@FLATNESS
+@pytest.mark.parametrize("case", list(CASES))
+def test03_agrees_with_the_drjit_kernel(case, leaf_flatness):
+    """Both exact kernels answer the same rays the same way: the same hits on the same
+    patches, ``t`` and ``(u, v)`` to float32 rounding of the Newton solve."""
+    cp, o, d, ref = case_rays(case)
+    valid, t, uv, index = trace(NativeIntersector(cp, leaf_flatness), o, d)
+    valid_k, t_k, uv_k, index_k = trace(ExactIntersector(cp, leaf_flatness=leaf_flatness), o, d)
+    differ = valid != valid_k
+    both = valid & valid_k
+    # At a shared edge either patch is right (seams); t and (u, v) are compared where the
+    # ray crosses the surface cleanly (near a tangency, two roots merge and t is
+    # ill-conditioned) and away from poles (where u or v is any).
+    clean = both & (ref["cos"] >= 0.01) & ~ref["ambiguous"]
+    same = clean & (index == index_k)
+    # The roots' rounding (residual tolerance ~4e-6 of the diagonal) moves t by that over the
+    # cosine between the ray and the normal.
+    scale = np.linalg.norm(d, axis=1) * ref["cos"] / diagonal(cp)
+    dt = np.abs(t[same] - t_k[same]) * scale[same]
+    print(f"\n[native vs Dr.Jit, {case}] rays {len(valid)}, hits {int(valid_k.sum())}, "
+          f"{int(differ.sum())} differ on hit/miss, {int((both & ~(index == index_k)).sum())} "
+          f"on the patch, worst |dt| cos/diag {dt.max() if dt.size else 0:.1e}")
+    assert differ.mean() <= 1e-3
+    assert dt.size == 0 or dt.max() < 1e-5
+    if case not in ("seams", "poles"):
+        assert (both & (index != index_k)).mean() <= 1e-3
+        assert np.abs(uv - uv_k)[same].max(initial=0.0) < 1e-4
+
+
+@needs_core
+def test04_scalar_variant(variant_scalar_rgb):
+    """scalar_rgb: Embree calls the one-ray routine."""
+    cp = teapot()
+    o, d = camera_rays(cp, 300, 21)
+    scene = mi.load_dict({"type": "scene", "s": teapot_shape()})
+    assert not is_bezier(scene.shapes()[0])
+    valid, t = np.zeros(len(o), bool), np.full(len(o), np.inf)
+    for k in range(len(o)):
+        si = scene.ray_intersect(mi.Ray3f(mi.Point3f(*o[k]), mi.Vector3f(*d[k])))
+        valid[k], t[k] = bool(si.is_valid()), float(si.t)
+        assert scene.ray_test(mi.Ray3f(mi.Point3f(*o[k]), mi.Vector3f(*d[k]))) == valid[k]
+    compare("native scalar teapot", cp, o, d, valid, t, reference.intersect(cp, o, d),
+            max_rel_dt=2e-4, excuse_grazing=0.01)
+
+
+# ---- Records ----
+
+@needs_core
+@pytest.mark.parametrize("flip", [False, True])
+def test05_records(flip):
+    cp = teapot()
+    o, d = camera_rays(cp, 3000, 14)
+    o = np.concatenate([o, *pole_rays(cp, 20)[:1]])
+    d = np.concatenate([d, pole_rays(cp, 20)[1]])
+    X = NativeIntersector(cp, flip_normals=flip)
+    ray = mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)))
+    si = X.scene.ray_intersect(ray)
+    valid = si.is_valid().numpy()
+    uv, index = si.uv.numpy().T[valid], si.prim_index.numpy()[valid]
+    S, S_u, S_v = reference.evaluate(cp[index], uv[:, 0], uv[:, 1])
+    diag = diagonal(cp)
+    p, n = si.p.numpy().T[valid], si.n.numpy().T[valid]
+    assert np.abs(p - S).max() < 1e-5 * diag
+    assert np.abs(p - (o + si.t.numpy()[:, None] * d)[valid]).max() < 1e-4 * diag
+    assert np.all(np.isfinite(n)) and np.allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-4)
+    N = np.cross(S_u, S_v)
+    good = np.linalg.norm(N, axis=1) > 1e-6 * diag ** 2
+    N = N[good] / np.linalg.norm(N[good], axis=1, keepdims=True)
+    assert np.abs(n[good] - (-N if flip else N)).max() < 1e-3
+    assert np.allclose(si.sh_frame.n.numpy().T[valid], n)
+    assert np.allclose(si.dp_du.numpy().T[valid], S_u, atol=1e-4 * diag)
+    assert np.allclose(si.dp_dv.numpy().T[valid], S_v, atol=1e-4 * diag)
+    assert np.all(np.isinf(si.t.numpy()[~valid]))
+    wi = si.wi.numpy().T[valid]
+    assert np.allclose(np.linalg.norm(wi, axis=1), np.linalg.norm(d[valid], axis=1), rtol=1e-4)
+    # The pole rays hit at the poles: their normals are finite too (checked above).
+    assert valid[-20:].any()
+
+
+# ---- Mitsuba's integrators ----
+
+def _scene(backend, spp=8, res=24):
+    return mi.load_dict({
+        "type": "scene",
+        "sensor": {"type": "perspective", "fov": 35,
+                   "to_world": mi.ScalarTransform4f().look_at(origin=[2, -7, 5],
+                                                              target=[0.2, 0, 1.4],
+                                                              up=[0, 0, 1]),
+                   "film": {"type": "hdrfilm", "width": res, "height": res,
+                            "rfilter": {"type": "box"}},
+                   "sampler": {"type": "independent", "sample_count": spp}},
+        "light": {"type": "constant"},
+        "sun": {"type": "directional", "direction": [1, 1, -2], "irradiance": 3.0},
+        "teapot": {"type": "bezier", "filename": reference_teapot(), "backend": backend,
+                   "flip_normals": True,
+                   "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb",
+                                                               "value": [0.6, 0.5, 0.3]}}},
+    })
+
+
+@needs_core
+def test06_aov_matches_exact_aov():
+    """Mitsuba's `aov` on the native shape sees what `exact_aov` sees on the same rays."""
+    aovs = "d:depth,uv:uv,n:geo_normal,i:prim_index"
+    native_img = np.array(mi.render(_scene("exact"), spp=1, seed=3,
+                                    integrator=mi.load_dict({"type": "aov", "aovs": aovs})))
+    exact_img = np.array(mi.render(_scene("mesh"), spp=1, seed=3,
+                                   integrator=mi.load_dict({"type": "exact_aov",
+                                                            "aovs": aovs})))
+    depth, depth_x = native_img[..., 0], exact_img[..., 0]
+    hit, hit_x = depth > 0, depth_x > 0
+    assert hit.sum() > 100
+    assert np.mean(hit != hit_x) < 0.01
+    both = hit & hit_x & (native_img[..., 6] == exact_img[..., 6])
+    assert both.mean() > 0.95 * hit.mean()
+    assert np.abs(depth - depth_x)[both].max() < 1e-4 * depth[both].max()
+    assert np.abs(native_img[..., 1:6] - exact_img[..., 1:6])[both].max() < 2e-3
+
+
+def _relative_difference(a, b):
+    return float(np.abs(a - b).mean() / max(np.abs(b).mean(), 1e-8))
+
+
+@needs_core
+def test07_path_matches_exact_path():
+    """`path` on the native shape against `exact_path` on the mesh-backed shape: the same
+    image up to noise (independent seeds), measured against the noise between two seeds."""
+    spp = 32
+    path = {"type": "path", "max_depth": 4}
+    a = np.array(mi.render(_scene("exact", spp), spp=spp, seed=1, integrator=mi.load_dict(path)))
+    b = np.array(mi.render(_scene("mesh", spp), spp=spp, seed=2,
+                           integrator=mi.load_dict({"type": "exact_path", "max_depth": 4})))
+    c = np.array(mi.render(_scene("mesh", spp), spp=spp, seed=3,
+                           integrator=mi.load_dict({"type": "exact_path", "max_depth": 4})))
+    noise = _relative_difference(b, c)
+    print(f"\n[path native vs exact_path] {_relative_difference(a, b):.4f}, noise {noise:.4f}")
+    assert _relative_difference(a, b) < 1.5 * noise + 1e-3
+
+
+@needs_core
+def test08_scalar_path_matches_the_mesh(variant_scalar_rgb):
+    """scalar_rgb (no Dr.Jit kernel there): `path` on the native shape against `path` on the
+    mesh backend (within its certified 1e-4 of the surface), within noise."""
+    spp = 8
+    path = {"type": "path", "max_depth": 3}
+    a = np.array(mi.render(_scene("exact", spp, 16), spp=spp, seed=1,
+                           integrator=mi.load_dict(path)))
+    b = np.array(mi.render(_scene("mesh", spp, 16), spp=spp, seed=2,
+                           integrator=mi.load_dict(path)))
+    c = np.array(mi.render(_scene("mesh", spp, 16), spp=spp, seed=3,
+                           integrator=mi.load_dict(path)))
+    noise = _relative_difference(b, c)
+    print(f"\n[scalar path native vs mesh] {_relative_difference(a, b):.4f}, noise {noise:.4f}")
+    assert _relative_difference(a, b) < 1.5 * noise + 1e-3
+
+
+# ---- Fallback and refusals ----
+
+@pytest.fixture
+def fresh_state():
+    native.reset()
+    yield
+    native.reset()
+
+
+def _fallback_shapes(monkeypatch, record):
+    """Two exact-backend shapes loaded while the build record is ``record`` (None: absent),
+    and the warnings they raised."""
+    monkeypatch.setattr(native, "record_path", lambda: record)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        shapes = [mi.load_dict(teapot_shape()) for _ in range(2)]
+    return shapes, [w for w in caught if "backend='exact'" in str(w.message)]
+
+
+def test09_fallback_without_a_build(monkeypatch, tmp_path, fresh_state):
+    shapes, caught = _fallback_shapes(monkeypatch, tmp_path / "absent.json")
+    assert len(caught) == 1, [str(w.message) for w in caught]
+    assert "not built" in str(caught[0].message) and "pip install" in str(caught[0].message)
+    assert all(is_bezier(s) for s in shapes)
+    # The mesh shape works.
+    scene = mi.load_dict({"type": "scene", "s": shapes[0]})
+    ray = mi.Ray3f(mi.Point3f(0, -8, 1.5), mi.Vector3f(0, 1, 0))
+    assert scene.ray_intersect(ray).is_valid().numpy().all()
+
+
+def test10_fallback_on_another_mitsuba_version(monkeypatch, tmp_path, fresh_state):
+    record = tmp_path / "record.json"
+    record.write_text(json.dumps(dict(mitsuba="3.8.0", drjit=dr.__version__,
+                                      variants=["scalar_rgb"], seconds=1.0, error=None)))
+    shapes, caught = _fallback_shapes(monkeypatch, record)
+    assert len(caught) == 1
+    assert "mitsuba 3.8.0" in str(caught[0].message) and mi.__version__ in str(caught[0].message)
+    assert all(is_bezier(s) for s in shapes)
+
+
+def test11_fallback_after_a_failed_build(monkeypatch, tmp_path, fresh_state):
+    record = tmp_path / "record.json"
+    record.write_text(json.dumps(dict(mitsuba=None, drjit=None, variants=[], seconds=None,
+                                      error="no C++ compiler found (set CXX)")))
+    shapes, caught = _fallback_shapes(monkeypatch, record)
+    assert len(caught) == 1 and "no C++ compiler found" in str(caught[0].message)
+
+
+@needs_core
+def test12_refusals():
+    """What the exact shape cannot do yet is refused naming backend="mesh"."""
+    with pytest.raises(RuntimeError, match='backend="mesh"'):
+        mi.load_dict(teapot_shape(emitter={"type": "area"}))
+    scene = mi.load_dict({"type": "scene", "t": teapot_shape()})
+    params = mi.traverse(scene)
+    key = "t.control_points"
+    assert key in params
+    params[key] = params[key] * 1.01
+    with pytest.raises(RuntimeError, match='backend="mesh"'):
+        params.update()
+    with pytest.raises(RuntimeError, match="backend must be one of mesh, exact"):
+        mi.load_dict(teapot_shape(backend="bogus"))
+
+
+@needs_core
+def test13_bad_input_and_degenerate_rays():
+    cp = teapot()
+    bad = cp.copy()
+    bad[3, 1, 2, 0] = np.nan
+    with pytest.raises(RuntimeError, match="patch 3 are not finite"):
+        mi.load_dict({"type": "bezier", "backend": "exact", "control_points": mi.TensorXf(
+            bad.astype(np.float32).ravel(), shape=bad.shape)})
+    X = NativeIntersector(cp)
+    nan, inf = float("nan"), float("inf")
+    o = np.array([[0, -8, 1.5]] * 3 + [[nan, 0, 0], [inf, 0, 0], [0, -8, 1.5]])
+    d = np.array([[0, 0, 0], [nan, 1, 0], [inf, 1, 0], [0, 1, 0], [0, 1, 0], [0, 1, 0]])
+    valid, t, _, _ = trace(X, o, d)
+    assert not valid[:5].any() and valid[5]
+    # Long and short directions: the same hit, t in units of d. (Embree's own traversal, for
+    # triangles too, loses rays beyond about 1e-20 and 1e20: they never reach the shape.)
+    for scale in (1e-10, 1e10):
+        valid_s, t_s, _, _ = trace(X, o[5:], d[5:] * scale)
+        assert valid_s.all() and np.allclose(t_s * scale, t[5], rtol=1e-4)
