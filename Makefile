@@ -8,7 +8,8 @@ STAMP  := $(VENV)/.installed
 
 env: $(STAMP)
 
-$(STAMP): pyproject.toml setup.py mi_bezier_llvm.pth
+# native/: the install compiles the native exact core; an edit there rebuilds it.
+$(STAMP): pyproject.toml setup.py mi_bezier_llvm.pth $(wildcard native/*.cpp native/*.h native/*.py)
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
@@ -27,6 +28,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_intersect.py
 	$(PY) benchmarks/bench_exact.py
 	$(PY) benchmarks/bench_scale.py
+	$(PY) benchmarks/bench_native.py
 
 gallery: $(STAMP)
 	$(PY) tools/gallery.py

@@ -54,6 +54,23 @@ class build_native(build_ext):
             print(f"mi_bezier: WARNING: the native exact core was not built ({error}); "
                   "the bezier shape will use its mesh backend")
 
+    def copy_extensions_to_source(self):
+        # Editable installs: the library where it was built, and always its build record
+        # (setuptools' own copy would fail on a library a failed build did not make).
+        builder = _native_builder()
+        build_py = self.get_finalized_command("build_py")
+        for ext in self.extensions:
+            fullname = self.get_ext_fullname(ext.name)
+            package = ".".join(fullname.split(".")[:-1])
+            regular = os.path.join(self.build_lib, self.get_ext_filename(fullname))
+            inplace = os.path.join(build_py.get_package_dir(package), os.path.basename(regular))
+            if os.path.exists(regular):
+                self.copy_file(regular, inplace, level=self.verbose)
+            elif os.path.exists(inplace):
+                os.remove(inplace)     # a stale library of an earlier build
+            self.copy_file(str(builder.record_path(regular)), str(builder.record_path(inplace)),
+                           level=self.verbose)
+
     def get_outputs(self):
         # The build record always, the library where it was built.
         builder = _native_builder()

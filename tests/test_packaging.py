@@ -30,7 +30,9 @@ from mi_bezier import _llvm
 REPO = Path(__file__).resolve().parents[1]
 #: What the build needs from the checkout (what an sdist would hold).
 SOURCES = ("pyproject.toml", "setup.py", "README.md", "mi_bezier_startup.py",
-           "mi_bezier_llvm.pth", "mi_bezier")
+           "mi_bezier_llvm.pth", "mi_bezier", "native")
+#: The native core's variants the test wheel compiles (all of them take a minute more).
+NATIVE_VARIANTS = "llvm_ad_rgb"
 DEPENDENCIES = ("mitsuba", "drjit", "numpy", "OpenEXR")
 LLVM_DISTRIBUTION = "karellen-llvm-core"
 #: Names of the .pth file that shows the dependencies to the fresh environment: one that
@@ -74,8 +76,8 @@ def clean_environment():
     return env
 
 
-def run(args, cwd, timeout=120):
-    result = subprocess.run([str(a) for a in args], cwd=cwd, env=clean_environment(),
+def run(args, cwd, timeout=120, **env):
+    result = subprocess.run([str(a) for a in args], cwd=cwd, env={**clean_environment(), **env},
                             capture_output=True, text=True, timeout=timeout)
     assert result.returncode == 0, (f"{args} failed ({result.returncode}):\n"
                                     f"{result.stdout[-3000:]}\n{result.stderr[-6000:]}")
@@ -113,12 +115,14 @@ def wheel(tmp_path_factory):
         path = REPO / name
         if path.is_dir():
             shutil.copytree(path, source / name,
-                            ignore=shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info"))
+                            ignore=shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info",
+                                                          "_bezier_native*"))
         else:
             shutil.copy2(path, source / name)
     out = work / "dist"
     run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index",
-         "--disable-pip-version-check", "-q", "-w", out, source], cwd=work, timeout=300)
+         "--disable-pip-version-check", "-q", "-w", out, source], cwd=work, timeout=300,
+        MI_BEZIER_NATIVE_VARIANTS=NATIVE_VARIANTS)
     wheels = list(out.glob("mi_bezier-*.whl"))
     assert len(wheels) == 1, wheels
     return wheels[0]
@@ -259,3 +263,40 @@ def test03_render_in_fresh_env(fresh_env, tmp_path):
     # darker than the sky behind it: both integrators saw the patch, not only the emitter.
     for name in ("path", "exact_path"):
         assert out[name]["min"] < 0.9, out
+
+
+NATIVE = textwrap.dedent("""
+    import json
+    import mitsuba as mi
+    mi.set_variant("llvm_ad_rgb")
+    import mi_bezier
+    from mi_bezier.plugin import native
+    core = native.load()
+    scene = mi.load_dict({"type": "scene", "s": {"type": "bezier", "backend": "exact",
+                          "bpt": "1 1 1  0 0 0  0 1 0  1 0 0  1 1 0"}})
+    si = scene.ray_intersect(mi.Ray3f(mi.Point3f(0.25, 0.5, 1), mi.Vector3f(0, 0, -1)))
+    print(json.dumps({"reason": native.unavailable_reason(), "library": str(native.library_path()),
+                      "variants": list(core.variants) if core else [],
+                      "hit": bool(si.is_valid()[0]),
+                      "uv": [float(x) for x in si.uv.numpy()[:, 0]]}))
+""")
+
+
+def test04_wheel_builds_the_native_core(wheel, fresh_env, tmp_path):
+    """`pip install .` compiles the native exact core into the wheel, and the installed
+    package loads it: the exact shape answers from site-packages."""
+    if _version("nanobind") is None:
+        pytest.skip("nanobind (the native core's build requirement) is not installed in the "
+                    "test environment: install the test extra, pip install -e '.[test]'")
+    python, site_packages = fresh_env
+    names = set(zipfile.ZipFile(wheel).namelist())
+    assert "mi_bezier/plugin/_bezier_native.json" in names
+    assert any(n.startswith("mi_bezier/plugin/_bezier_native.") and n.endswith(".so")
+               for n in names), sorted(names)
+    (tmp_path / "native.py").write_text(NATIVE)
+    out = json.loads(run([python, tmp_path / "native.py"], cwd=tmp_path, timeout=240)
+                     .stdout.strip().splitlines()[-1])
+    assert out["reason"] is None, out
+    assert Path(out["library"]).resolve().is_relative_to(site_packages.resolve()), out
+    assert NATIVE_VARIANTS in out["variants"] and out["hit"], out
+    assert abs(out["uv"][0] - 0.25) < 1e-5 and abs(out["uv"][1] - 0.5) < 1e-5, out
