@@ -67,6 +67,13 @@ def shadow_rays(exact, ray, light, seed=0):
     geometry = exact.surface(uv, dr.gather(mi.UInt32, mi.UInt32(patch), index))
     si = dr.zeros(mi.SurfaceInteraction3f, count)
     si.p, si.n = mi.Point3f(geometry["p"]), mi.Normal3f(geometry["n"])
+    return spawned_rays(si, light, seed)
+
+
+def spawned_rays(si, light, seed=0):
+    """Rays spawned from the surface points ``si`` towards the point ``light`` and in random
+    directions: ``[("to light", rays), ("random", rays)]``."""
+    count = dr.width(si.p)
     rng = np.random.default_rng(seed)
     w = rng.normal(size=(count, 3))
     w /= np.linalg.norm(w, axis=1, keepdims=True)

@@ -445,6 +445,38 @@ template <typename V> inline Net<V> project(const float *net, const RayFrame<V> 
     return q;
 }
 
+/// Floats of a leaf's oriented box (see obb_cull()): three unit axes, the low and high
+/// bounds of the net's offsets along them, and the largest offset's length.
+constexpr int OBB_FLOATS = 16;
+
+/**
+ * Whether the ray may meet the leaf within [0, t_best]: its control points' oriented box
+ * (axes along the leaf's mean u direction, its normal, and their cross product; bounds of the
+ * offsets from the net's anchor, so the test rounds relative to the ray's distance from the
+ * leaf, as project() does), padded by more than the hull cull's tolerance and the float32
+ * rounding of the dot products. Three slabs instead of the 16 projected points: most leaves
+ * whose axis-aligned box Embree hit but whose hull misses the ray stop here.
+ */
+template <typename V>
+inline mask_of<V> obb_cull(const KernelConstants &K, const Leaf &leaf, const float *net,
+                           const float *obb, const RayFrame<V> &ray, const V &t_best) {
+    V base[3] = { V(net[0]) - ray.o[0], V(net[1]) - ray.o[1], V(net[2]) - ray.o[2] };
+    V reach = vmax(vmax(vabs(base[0]), vabs(base[1])), vabs(base[2])) + V(obb[15]);
+    V pad = V(K.residual_relative * leaf.diagonal) + V(4e-6f) * reach;
+    V near(0.f), far = t_best;
+    for (int k = 0; k < 3; ++k) {
+        const float *a = obb + 3 * k;
+        V p = vfma(V(a[0]), base[0], vfma(V(a[1]), base[1], V(a[2]) * base[2]));
+        V q = vfma(V(a[0]), ray.d[0], vfma(V(a[1]), ray.d[1], V(a[2]) * ray.d[2]));
+        V tiny(1e-30f);
+        V inv = V(1.f) / sel(vabs(q) < tiny, vcopysign(tiny, q), q);
+        V t0 = (V(obb[9 + k]) - pad + p) * inv, t1 = (V(obb[12 + k]) + pad + p) * inv;
+        near = vmax(near, vmin(t0, t1));
+        far = vmin(far, vmax(t0, t1));
+    }
+    return near <= far * V(1.f + 4.8e-7f);
+}
+
 /// A sub-rectangle of a leaf, in leaf-local parameters: code depth | su << 4 | sv << 12, with
 /// su, sv in units of 2^-sub_code_depth (0: the whole leaf).
 struct SubRect {

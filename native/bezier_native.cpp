@@ -110,19 +110,23 @@ public:
             host_copy<float>(scale.array()).size() != N)
             Throw("bezier_native: inconsistent patches (%zu numbers) and leaves (%zu, %zu)",
                   cp.size(), L, cell.size());
-        m_cp_host = std::move(cp);
+        m_patch_count = N;
         m_leaves.resize(L);
         m_leaf_boxes.resize(L);
         m_leaf_nets.resize(mi_bezier::NET_FLOATS * L);
+        m_leaf_obbs.resize(mi_bezier::OBB_FLOATS * L);
         for (size_t k = 0; k < L; ++k) {
             if (lp[k] >= N)
                 Throw("bezier_native: leaf %zu names patch %u of %zu", k, lp[k], N);
             m_leaves[k] = { lp[k], cell[4 * k], cell[4 * k + 1], cell[4 * k + 2], cell[4 * k + 3] };
-            m_leaf_boxes[k] = leaf_net(m_leaves[k], &m_leaf_nets[mi_bezier::NET_FLOATS * k]);
+            m_leaf_boxes[k] = leaf_net(&cp[48 * (size_t) lp[k]], m_leaves[k],
+                                       &m_leaf_nets[mi_bezier::NET_FLOATS * k],
+                                       &m_leaf_obbs[mi_bezier::OBB_FLOATS * k]);
             m_bbox.expand(m_leaf_boxes[k]);
         }
-        // The records' buffers (differentiable types; detached in this slice).
-        m_cp = dr::load<FloatStorage>(m_cp_host.data(), m_cp_host.size());
+        // The records' buffers: the patches' tensor itself (not copied), the normal scale and
+        // each leaf's patch.
+        m_cp = patches.array();
         m_normal_scale = FloatStorage(scale.array());
         m_leaf_patch = UInt32Storage(leaf_patch.array());
         m_patch_tensor = patches;
@@ -264,7 +268,7 @@ public:
     std::string to_string() const override {
         std::ostringstream oss;
         oss << "BezierNative[" << std::endl
-            << "  patches = " << m_cp_host.size() / 48 << "," << std::endl
+            << "  patches = " << m_patch_count << "," << std::endl
             << "  leaves = " << m_leaves.size() << "," << std::endl
             << "  bbox = " << string::indent(m_bbox) << "," << std::endl
             << "  " << string::indent(get_children_string()) << std::endl
@@ -286,11 +290,61 @@ private:
         return out;
     }
 
-    /// The leaf's control points (float64 de Casteljau of the float32 patch) into `net` as
+    /// The oriented box of mi_bezier::obb_cull() for a stored net (anchor and offsets): axes
+    /// along the mean u direction, the normal and their cross product (the world axes where
+    /// the leaf is degenerate), bounds in float64 rounded outwards.
+    static void oriented_box(const float *net, float *obb) {
+        const float *off = net + 3;
+        auto point = [&](int m, int c) { return (double) off[3 * m + c]; };
+        double eu[3], ev[3];
+        for (int c = 0; c < 3; ++c) {
+            eu[c] = (point(12, c) - point(0, c)) + (point(15, c) - point(3, c));
+            ev[c] = (point(3, c) - point(0, c)) + (point(15, c) - point(12, c));
+        }
+        double n[3] = { eu[1] * ev[2] - eu[2] * ev[1], eu[2] * ev[0] - eu[0] * ev[2],
+                        eu[0] * ev[1] - eu[1] * ev[0] };
+        double len_u = std::sqrt(eu[0] * eu[0] + eu[1] * eu[1] + eu[2] * eu[2]),
+               len_n = std::sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);
+        double axes[3][3] = { { 1, 0, 0 }, { 0, 1, 0 }, { 0, 0, 1 } };
+        if (len_u > 0 && len_n > 1e-12 * len_u * len_u) {
+            for (int c = 0; c < 3; ++c) {
+                axes[0][c] = eu[c] / len_u;
+                axes[2][c] = n[c] / len_n;
+            }
+            const double *a = axes[0], *b = axes[2];
+            double w[3] = { b[1] * a[2] - b[2] * a[1], b[2] * a[0] - b[0] * a[2],
+                            b[0] * a[1] - b[1] * a[0] };
+            double len_w = std::sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2]);
+            for (int c = 0; c < 3; ++c)
+                axes[1][c] = w[c] / len_w;
+        }
+        double radius = 0;
+        for (int k = 0; k < 3; ++k) {
+            double lo = INFINITY, hi = -INFINITY;
+            for (int m = 0; m < 16; ++m) {
+                double x = axes[k][0] * point(m, 0) + axes[k][1] * point(m, 1) +
+                           axes[k][2] * point(m, 2);
+                lo = std::min(lo, x);
+                hi = std::max(hi, x);
+                if (k == 0)
+                    radius = std::max(radius, std::sqrt(point(m, 0) * point(m, 0) +
+                                                        point(m, 1) * point(m, 1) +
+                                                        point(m, 2) * point(m, 2)));
+            }
+            for (int c = 0; c < 3; ++c)
+                obb[3 * k + c] = (float) axes[k][c];
+            obb[9 + k] = std::nextafter((float) lo, -INFINITY);
+            obb[12 + k] = std::nextafter((float) hi, INFINITY);
+        }
+        obb[15] = std::nextafter((float) radius, INFINITY);
+    }
+
+    /// The leaf's control points (float64 de Casteljau of its patch's float32 points `cp`)
+    /// into `net` as
     /// mi_bezier::project() reads them, and its box: their hull, padded outwards so that
     /// float32 rounding in Embree's box test never drops it.
-    ScalarBoundingBox3f leaf_net(const mi_bezier::Leaf &leaf, float *net) const {
-        const float *cp = &m_cp_host[48 * (size_t) leaf.patch];
+    static ScalarBoundingBox3f leaf_net(const float *cp, const mi_bezier::Leaf &leaf,
+                                        float *net, float *obb) {
         double q[3][16];
         for (int m = 0; m < 16; ++m)
             for (int c = 0; c < 3; ++c)
@@ -325,6 +379,7 @@ private:
             scale = std::max(scale, std::max(std::abs(lo[c]), std::abs(hi[c])));
             extent = std::max(extent, hi[c] - lo[c]);
         }
+        oriented_box(net, obb);
         double pad = 1e-6 * std::max(scale, extent) + 1e-30;
         ScalarBoundingBox3f box;
         for (int c = 0; c < 3; ++c) {
@@ -334,73 +389,108 @@ private:
         return box;
     }
 
+    /// Packets with at most this many live lanes are answered lane by lane.
+    static constexpr size_t SCALAR_LANES = 2;
+
     /**
      * The nearest root (`any_hit`: any root) of each ray in leaf `prim_index`, t in units of
      * ray.d: one ray (FloatP = float), or a packet whose first visit of the leaf runs on all
-     * lanes at once and whose undecided lanes (splits, rare) go on one by one.
+     * lanes at once and whose undecided lanes (splits, rare) go on one by one (all of them
+     * where few are live).
      */
     template <typename FloatP, typename Ray3fP>
     std::tuple<dr::mask_t<FloatP>, FloatP, FloatP, FloatP>
     intersect(const Ray3fP &ray, ScalarIndex prim_index, const dr::mask_t<FloatP> &active,
               bool any_hit) const {
         using V = FloatP;
-        const mi_bezier::Leaf &leaf = m_leaves[prim_index];
-        const float *net = &m_leaf_nets[mi_bezier::NET_FLOATS * (size_t) prim_index];
-        V o[3] = { ray.o.x(), ray.o.y(), ray.o.z() }, d[3] = { ray.d.x(), ray.d.y(), ray.d.z() };
-        V maxt(ray.maxt);
-        mi_bezier::RayFrame<V> frame = mi_bezier::ray_frame(o, d, maxt);
-        auto live = active & frame.ok;
-        V t_max = dr::minimum(maxt * frame.length, V(std::numeric_limits<float>::max()));
         if constexpr (std::is_arithmetic_v<V>) {
-            if (!live)
+            if (!active)
                 return { false, dr::Infinity<float>, 0.f, 0.f };
-            mi_bezier::LeafHit h =
-                mi_bezier::intersect_leaf(m_constants, leaf, net, frame, t_max, any_hit);
-            return { h.found, h.found ? h.t / frame.length : dr::Infinity<float>, h.u, h.v };
+            float o[3] = { ray.o.x(), ray.o.y(), ray.o.z() },
+                  d[3] = { ray.d.x(), ray.d.y(), ray.d.z() };
+            mi_bezier::LeafHit h = intersect_one(o, d, ray.maxt, dr::Infinity<float>,
+                                                 prim_index, any_hit);
+            return { h.found, h.t, h.u, h.v };
         } else {
-            if (dr::none(live))
+            size_t count = dr::count(active);
+            if (count == 0)
                 return { false, dr::Infinity<V>, 0.f, 0.f };
-            mi_bezier::Net<V> q = mi_bezier::project(net, frame);
-            mi_bezier::Visit<V> r =
-                mi_bezier::visit(m_constants, leaf, mi_bezier::SubRect(0, m_constants.sub_code_depth),
-                                 q, mi_bezier::net_bounds(q), t_max, live);
-            auto found = r.found;
-            V t = dr::select(found, r.t, dr::Infinity<V>);
-            V u = dr::clip(dr::fmadd(r.ul, V(leaf.size), V(leaf.u0)), 0.f, 1.f),
-              v = dr::clip(dr::fmadd(r.vl, V(leaf.size), V(leaf.v0)), 0.f, 1.f);
-            auto split = any_hit ? r.split & ~found : r.split;
-            if (dr::any(split)) {
+            const mi_bezier::Leaf &leaf = m_leaves[prim_index];
+            V o[3] = { ray.o.x(), ray.o.y(), ray.o.z() },
+              d[3] = { ray.d.x(), ray.d.y(), ray.d.z() };
+            V maxt(ray.maxt), t = dr::Infinity<V>, u = 0.f, v = 0.f;
+            dr::mask_t<V> found = false, rest = active;
+            // Incoherent rays reach a leaf one or two lanes at a time (Embree's packet
+            // traversal, measured): those lanes go one by one rather than as a packet.
+            if (count > SCALAR_LANES) {
+                const float *net = &m_leaf_nets[mi_bezier::NET_FLOATS * (size_t) prim_index],
+                            *obb = &m_leaf_obbs[mi_bezier::OBB_FLOATS * (size_t) prim_index];
+                mi_bezier::RayFrame<V> frame = mi_bezier::ray_frame(o, d, maxt);
+                V t_max = dr::minimum(maxt * frame.length, V(std::numeric_limits<float>::max()));
+                auto live = active & frame.ok &
+                            mi_bezier::obb_cull(m_constants, leaf, net, obb, frame, t_max);
+                rest = false;
+                if (dr::any(live)) {
+                    mi_bezier::Net<V> q = mi_bezier::project(net, frame);
+                    mi_bezier::Visit<V> r = mi_bezier::visit(
+                        m_constants, leaf, mi_bezier::SubRect(0, m_constants.sub_code_depth), q,
+                        mi_bezier::net_bounds(q), t_max, live);
+                    found = r.found;
+                    t = dr::select(found, r.t / frame.length, dr::Infinity<V>);
+                    u = dr::clip(dr::fmadd(r.ul, V(leaf.size), V(leaf.u0)), 0.f, 1.f);
+                    v = dr::clip(dr::fmadd(r.vl, V(leaf.size), V(leaf.v0)), 0.f, 1.f);
+                    // Undecided lanes (splits, rare) go on one by one.
+                    rest = any_hit ? r.split & ~found : r.split;
+                }
+            }
+            if (dr::any(rest)) {
                 constexpr size_t N = dr::size_v<V>;
-                alignas(64) float lanes[9][N];
-                V *fields[9] = { &o[0], &o[1], &o[2], &d[0], &d[1], &d[2], &t_max, &t, &u };
-                for (int k = 0; k < 9; ++k)
+                alignas(64) float lanes[11][N];
+                const V *fields[11] = { &o[0], &o[1], &o[2], &d[0], &d[1], &d[2], &maxt, &t,
+                                        &u, &v };
+                for (int k = 0; k < 10; ++k)
                     dr::store(lanes[k], *fields[k]);
-                alignas(64) float v_lanes[N], s_lanes[N];
-                dr::store(v_lanes, v);
-                dr::store(s_lanes, dr::select(split, V(1.f), V(0.f)));
+                dr::store(lanes[10], dr::select(rest, V(1.f), V(0.f)));
                 for (size_t i = 0; i < N; ++i) {
-                    if (s_lanes[i] == 0.f)
+                    if (lanes[10][i] == 0.f)
                         continue;
                     float oi[3] = { lanes[0][i], lanes[1][i], lanes[2][i] },
                           di[3] = { lanes[3][i], lanes[4][i], lanes[5][i] };
-                    mi_bezier::RayFrame<float> fi = mi_bezier::ray_frame(oi, di, lanes[6][i]);
-                    // A root of the first visit bounds the search in the sub-rectangles.
-                    float t_best = std::min(lanes[6][i], lanes[7][i]);
-                    mi_bezier::LeafHit h =
-                        mi_bezier::intersect_leaf(m_constants, leaf, net, fi, t_best, any_hit);
+                    // A root of the packet's visit bounds the search in the sub-rectangles.
+                    mi_bezier::LeafHit h = intersect_one(oi, di, lanes[6][i], lanes[7][i],
+                                                         prim_index, any_hit);
                     if (h.found) {
                         lanes[7][i] = h.t;
                         lanes[8][i] = h.u;
-                        v_lanes[i] = h.v;
+                        lanes[9][i] = h.v;
                     }
                 }
                 t = dr::load<V>(lanes[7]);
                 u = dr::load<V>(lanes[8]);
-                v = dr::load<V>(v_lanes);
+                v = dr::load<V>(lanes[9]);
                 found = t < dr::Infinity<V>;
             }
-            return { found, dr::select(found, t / frame.length, dr::Infinity<V>), u, v };
+            return { found, t, u, v };
         }
+    }
+
+    /// One ray in leaf `prim_index`: its nearest root (any root with `any_hit`) below
+    /// `t_bound` (units of d; a root already known, or infinity), t in units of d.
+    mi_bezier::LeafHit intersect_one(const float o[3], const float d[3], float maxt,
+                                     float t_bound, ScalarIndex prim_index, bool any_hit) const {
+        const mi_bezier::Leaf &leaf = m_leaves[prim_index];
+        const float *net = &m_leaf_nets[mi_bezier::NET_FLOATS * (size_t) prim_index],
+                    *obb = &m_leaf_obbs[mi_bezier::OBB_FLOATS * (size_t) prim_index];
+        mi_bezier::RayFrame<float> frame = mi_bezier::ray_frame(o, d, maxt);
+        float t_max = std::min(maxt * frame.length, std::numeric_limits<float>::max());
+        if (t_bound < dr::Infinity<float>)
+            t_max = std::min(t_max, t_bound * frame.length);
+        if (!frame.ok || !mi_bezier::obb_cull(m_constants, leaf, net, obb, frame, t_max))
+            return { dr::Infinity<float>, 0.f, 0.f, false };
+        mi_bezier::LeafHit h =
+            mi_bezier::intersect_leaf(m_constants, leaf, net, frame, t_max, any_hit);
+        h.t = h.found ? h.t / frame.length : dr::Infinity<float>;
+        return h;
     }
 
     // ---- Patch evaluation for the records (mi_bezier.core.patch, in Mitsuba types) ----
@@ -487,10 +577,12 @@ private:
     mi_bezier::KernelConstants m_constants;
     std::vector<mi_bezier::Leaf> m_leaves;
     std::vector<ScalarBoundingBox3f> m_leaf_boxes;
-    std::vector<float> m_cp_host;
+    size_t m_patch_count;
     /// Each leaf's net (mi_bezier::NET_FLOATS floats, see mi_bezier::project()): Embree
     /// visits leaves, and a leaf's net is projected, never restricted from its patch's.
     std::vector<float> m_leaf_nets;
+    /// Each leaf's oriented box (mi_bezier::OBB_FLOATS floats, see mi_bezier::obb_cull()).
+    std::vector<float> m_leaf_obbs;
     ScalarBoundingBox3f m_bbox;
     FloatStorage m_cp, m_normal_scale;
     UInt32Storage m_leaf_patch;

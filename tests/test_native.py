@@ -62,12 +62,7 @@ class NativeIntersector:
     ``leaf_flatness``) in a scene, answering like :class:`ExactIntersector`."""
 
     def __init__(self, cp, leaf_flatness=None, **props):
-        assert native.register(mi.variant())
-        properties = mi.Properties(native.PLUGIN_NAME)
-        for key, value in {**native.native_properties(build_tree(cp, leaf_flatness), cp),
-                           **props}.items():
-            properties[key] = value
-        self.shape = mi.PluginManager.instance().create_object(properties)
+        self.shape = native.create(build_tree(cp, leaf_flatness), cp, **props)
         self.scene = mi.load_dict({"type": "scene", "s": self.shape})
 
     def intersect(self, ray):
@@ -153,6 +148,22 @@ def grazing_rays(n=3000, seed=10):
     return o, d
 
 
+def pinhole_rays(cp, res=64):
+    """Camera rays from one eye through a grid, in scanline order: Embree hands them to a leaf
+    as packets with many live lanes (the packet path; random rays come one lane at a time)."""
+    lo, hi = cp.reshape(-1, 3).min(0), cp.reshape(-1, 3).max(0)
+    centre, size = 0.5 * (lo + hi), np.linalg.norm(hi - lo)
+    eye = centre + np.array([0.3, -1.2, 0.7]) * size
+    forward = (centre - eye) / np.linalg.norm(centre - eye)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    s = np.linspace(-0.25, 0.25, res)
+    x, y = np.meshgrid(s, s)
+    d = forward + x.reshape(-1, 1) * right + y.reshape(-1, 1) * up
+    return np.broadcast_to(eye, d.shape).copy(), d
+
+
 def _scaled(scale, shift):
     def make():
         cp = (teapot() * scale + shift).astype(np.float32).astype(np.float64)
@@ -164,6 +175,7 @@ def _scaled(scale, shift):
 #: name: () -> (control points, origins, directions).
 CASES = {
     "teapot": lambda: (teapot(), *camera_rays(teapot(), 4000, 6)),
+    "camera": lambda: (teapot(), *pinhole_rays(teapot())),
     "fold": lambda: (folded_patch(), *camera_rays(folded_patch(), 2000, 5)),
     "poles": lambda: (teapot(), *pole_rays(teapot())),
     "seams": lambda: (teapot(), *seam_rays(teapot())),
@@ -206,8 +218,10 @@ def test03_agrees_with_the_drjit_kernel(case, leaf_flatness):
     """Both exact kernels answer the same rays the same way: the same hits on the same
     patches, ``t`` and ``(u, v)`` to float32 rounding of the Newton solve."""
     cp, o, d, ref = case_rays(case)
-    valid, t, uv, index = trace(NativeIntersector(cp, leaf_flatness), o, d)
-    valid_k, t_k, uv_k, index_k = trace(ExactIntersector(cp, leaf_flatness=leaf_flatness), o, d)
+    X, kernel = NativeIntersector(cp, leaf_flatness), ExactIntersector(cp,
+                                                                     leaf_flatness=leaf_flatness)
+    valid, t, uv, index = trace(X, o, d)
+    valid_k, t_k, uv_k, index_k = trace(kernel, o, d)
     differ = valid != valid_k
     both = valid & valid_k
     # At a shared edge either patch is right (seams); t and (u, v) are compared where the
@@ -224,6 +238,11 @@ def test03_agrees_with_the_drjit_kernel(case, leaf_flatness):
           f"on the patch, worst |dt| cos/diag {dt.max() if dt.size else 0:.1e}")
     assert differ.mean() <= 1e-3
     assert dt.size == 0 or dt.max() < 1e-5
+    # Shadow rays: any hit below maxt.
+    ray = mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)))
+    ray.maxt = mi.Float(np.where(valid_k, 0.5 * t_k, 10.0).astype(np.float32))
+    test, test_k = X.test(ray).numpy(), kernel.test(ray).numpy()
+    assert np.mean(test != test_k) <= 1e-3
     if case not in ("seams", "poles"):
         assert (both & (index != index_k)).mean() <= 1e-3
         assert np.abs(uv - uv_k)[same].max(initial=0.0) < 1e-4

@@ -220,16 +220,32 @@ def exact_shape(props, mesh_class, reader):
     reader._checked_bounds(source)
     world = source.world()
     tree = build_apart(lambda: exact_build.build_tree(world))
-    native = mi.Properties(PLUGIN_NAME)
-    if props.id():
-        native.set_id(props.id())
-    for key in props.keys():
-        if isinstance(props[key], mi.Object):
-            native[key] = props[key]         # bsdf, interior, exterior
-    native["flip_normals"] = bool(props.get("flip_normals", False))
-    for key, value in native_properties(tree, world).items():
-        native[key] = value
-    return mi.PluginManager.instance().create_object(native)
+    children = {key: props[key] for key in props.keys() if isinstance(props[key], mi.Object)}
+    return create(tree, world, props.id(), flip_normals=bool(props.get("flip_normals", False)),
+                  **children)       # bsdf, interior, exterior
+
+
+def create(tree, world, id: str = "", **props):
+    """The native shape of a leaf bound (registered in the current variant first).
+
+    Args:
+        tree: the :class:`~mi_bezier.exact.build.Tree` of ``world``.
+        world: ``(N, 4, 4, 3)`` float64 world-space control points.
+        id: the shape's id.
+        props: more properties (``flip_normals``, a ``bsdf`` object, media).
+
+    Raises:
+        RuntimeError: the native core is not available in this variant.
+    """
+    reason = fallback_reason(mi.variant())
+    if reason:
+        raise RuntimeError(f"the native bezier core is unavailable: {reason}")
+    # Through load_dict, which stores the tensors as they are (setting them one by one on an
+    # mi.Properties tries, and reports, conversions to other property types first).
+    spec = {"type": PLUGIN_NAME, **native_properties(tree, world), **props}
+    if id:
+        spec["id"] = id
+    return mi.load_dict(spec)
 
 
 def native_properties(tree, world) -> dict:
@@ -275,6 +291,6 @@ def native_properties(tree, world) -> dict:
     }
 
 
-__all__ = ["NativeCore", "exact_shape", "fallback_reason", "library_path", "load",
+__all__ = ["NativeCore", "create", "exact_shape", "fallback_reason", "library_path", "load",
            "native_properties", "record_path", "register", "unavailable_reason",
            "warn_fallback"]
