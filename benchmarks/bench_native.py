@@ -98,7 +98,7 @@ def model_rows(name, cp, ray_sets, runs):
         count = dr.width(ray)
         rows.append((name, len(cp), tess.faces.shape[0], label,
                      *(count / t / 1e6 for t in wall), wall[1] / wall[0], cpu[1] / cpu[0],
-                     wall[1] / wall[2]))
+                     wall[2] / wall[0]))
     load = (name, kernel.leaf_count, t_native, t_mesh, extra, mesh_bytes)
     return rows, load
 
@@ -152,6 +152,7 @@ def main():
 
     print(f"\nNative exact shape vs Embree on the default mesh, {args.res}x{args.res} rays, "
           f"median of {args.runs} warm runs; ratio = mesh time / native time (target >= 1)")
+    # native/Dr.Jit: the native core's speed over the Dr.Jit kernel's (same rays).
     print(f"{'model':<12} {'patches':>8} {'triangles':>10} {'rays':<16} {'native Mr/s':>11} "
           f"{'mesh Mr/s':>10} {'Dr.Jit Mr/s':>11} {'ratio':>6} {'(cpu)':>6} "
           f"{'native/Dr.Jit':>13}")

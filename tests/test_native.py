@@ -458,3 +458,25 @@ def test13_bad_input_and_degenerate_rays():
     for scale in (1e-10, 1e10):
         valid_s, t_s, _, _ = trace(X, o[5:], d[5:] * scale)
         assert valid_s.all() and np.allclose(t_s * scale, t[5], rtol=1e-4)
+
+
+@needs_core
+@pytest.mark.parametrize("variant", ["scalar_spectral", "llvm_ad_mono", "llvm_ad_spectral",
+                                     "llvm_ad_spectral_polarized"])
+def test14_other_variants(variant):
+    """The other compiled variants: Mitsuba's `path`, `direct` and `volpath` render the native
+    shape, and its hits agree with the mesh backend's to within the mesh's max_error."""
+    from conftest import use_variant
+    use_variant(variant)
+    if variant not in native.load().variants:
+        pytest.skip(f"the native core was not compiled for {variant}")
+    for integrator in ("path", "direct", "volpath"):
+        image = np.array(mi.render(_scene("exact", 2, 8), spp=2,
+                                   integrator=mi.load_dict({"type": integrator})))
+        assert np.isfinite(image).all() and image.mean() > 0
+    ray = mi.Ray3f(mi.Point3f(0.2, -8, 1.5), mi.Vector3f(0, 1, 0))
+    # The scenes outlive the (lazily evaluated) queries.
+    scenes = [mi.load_dict({"type": "scene", "s": teapot_shape(backend=b)})
+              for b in ("exact", "mesh")]
+    t = [float(np.asarray(scene.ray_intersect(ray).t).ravel()[0]) for scene in scenes]
+    assert abs(t[0] - t[1]) < 1e-3, t
