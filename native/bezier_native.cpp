@@ -15,16 +15,17 @@
 
      * - patches
        - |tensor|
-       - World-space float32 control points, shape (N, 4, 4, 3), P[i][j] with u over i.
+       - World-space float32 control points, 48 N numbers (P[i][j] with u over i; any shape,
+         read flat).
      * - normal_scale
        - |tensor|
-       - (N,) each patch's bounding-box diagonal (mi_bezier.core.patch.normal_scale).
+       - N numbers: each patch's bounding-box diagonal (mi_bezier.core.patch.normal_scale).
      * - leaf_patch
        - |tensor| (uint32)
-       - (L,) the patch of each leaf.
+       - L numbers: the patch of each leaf.
      * - leaf_cells
        - |tensor|
-       - (L, 4) each leaf's parameter square u0, v0, side and its bounding-box diagonal.
+       - 4 L numbers: each leaf's parameter square u0, v0, side and its bounding-box diagonal.
      * - kernel_*
        - |float| / |int| / |bool|
        - The exact kernel's constants (see mi_bezier.plugin.native.kernel_constants).
@@ -129,7 +130,9 @@ public:
         m_cp = patches.array();
         m_normal_scale = FloatStorage(scale.array());
         m_leaf_patch = UInt32Storage(leaf_patch.array());
-        m_patch_tensor = patches;
+        // Exposed as (N, 4, 4, 3), however Python shaped it (the tensors are read flat).
+        size_t shape[4] = { N, 4, 4, 3 };
+        m_patch_tensor = TensorXf(patches.array(), 4, shape);
         initialize();
     }
 

@@ -480,3 +480,20 @@ def test14_other_variants(variant):
               for b in ("exact", "mesh")]
     t = [float(np.asarray(scene.ray_intersect(ray).t).ravel()[0]) for scene in scenes]
     assert abs(t[0] - t[1]) < 1e-3, t
+
+
+@needs_core
+@pytest.mark.parametrize("count", [1, 3])
+def test15_quiet_load(capfd, count):
+    """A model of 1 or 3 patches loads without a word on stderr (the shape's
+    tensors of length 3 were tried as vectors and colours, and nanobind printed each failure);
+    `control_points` keeps its (N, 4, 4, 3) shape. (The patches come as .bpt text: a
+    `control_points` tensor of 3 patches is tried so by Mitsuba whatever the backend.)"""
+    cp = np.repeat(folded_patch(), count, axis=0) + np.arange(count)[:, None, None, None]
+    bpt = f"{count}\n" + "".join("3 3\n" + " ".join(f"{x:.17g}" for x in P.ravel()) + "\n"
+                                  for P in cp)
+    scene = mi.load_dict({"type": "scene", "s": {"type": "bezier", "backend": "exact",
+                                                  "bsdf": {"type": "diffuse"}, "bpt": bpt}})
+    assert not is_bezier(scene.shapes()[0])          # the native shape
+    assert "nanobind" not in capfd.readouterr().err
+    assert tuple(mi.traverse(scene)["s.control_points"].shape) == (count, 4, 4, 3)

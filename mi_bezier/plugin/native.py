@@ -269,11 +269,14 @@ def native_properties(tree, world) -> dict:
     scale = np.concatenate([patch_math.normal_scale(world[k:k + 65536])
                             for k in range(0, N, 65536)]).astype(np.float32)
     max_sub_depth, refine, tolerance_side = exact_kernel.leaf_step_parameters(tree)
+    # Tensors with a leading unit axis (the shape reads them flat): Mitsuba's properties try
+    # a tensor of length 3 as a vector or a colour first, and nanobind reports each failure.
     return {
-        "patches": mi.TensorXf(tree.patch_cp, shape=(N, 4, 4, 3)),
-        "normal_scale": mi.TensorXf(scale),
-        "leaf_patch": mi.TensorXu(np.ascontiguousarray(tree.leaf_patch, dtype=np.uint32)),
-        "leaf_cells": mi.TensorXf(cells.reshape(-1), shape=cells.shape),
+        "patches": mi.TensorXf(tree.patch_cp, shape=(1, N * 48)),
+        "normal_scale": mi.TensorXf(scale, shape=(1, N)),
+        "leaf_patch": mi.TensorXu(np.ascontiguousarray(tree.leaf_patch, dtype=np.uint32),
+                                  shape=(1, tree.leaf_count)),
+        "leaf_cells": mi.TensorXf(cells.reshape(-1), shape=(1, cells.size)),
         "kernel_newton_steps": exact_kernel.NEWTON_STEPS,
         "kernel_newton_fixed_steps": exact_kernel.NEWTON_FIXED_STEPS,
         "kernel_newton_converged": exact_kernel.NEWTON_CONVERGED,
