@@ -177,20 +177,17 @@ class Buffers:
         self.leaf_packets = tree.leaf_words // 4
         #: How deep a leaf may be split during traversal
         #: (:func:`~mi_bezier.exact.layout.max_sub_depth`: nearest roots at grazing rays and
-        #: folds are resolved as finely as in a ``NEWTON_FLATNESS`` tree), and the entries of
-        #: the per-lane stack (:func:`~mi_bezier.exact.layout.stack_size`), both the tree's.
-        self.max_sub_depth = tree.max_sub_depth
+        #: folds are resolved as finely as in a ``NEWTON_FLATNESS`` tree), whether leaves may
+        #: be too curved for Newton (a coarse tree, refined per ray), and the entries of the
+        #: per-lane stack (:func:`~mi_bezier.exact.layout.stack_size`), all the tree's.
+        self.max_sub_depth, self.refine, tolerance_side = leaf_step_parameters(tree)
         self.stack_size = tree.stack_size
-        #: Whether leaves may be too curved for Newton (a coarse tree), refined per ray.
-        self.refine = tree.curvature > NEWTON_FLATNESS
         #: Values of one tree that would otherwise be literals in the kernel's code (one
         #: kernel compiled per tree, 0.7 s each, and a recording each): ``UInt32`` words read
         #: by the kernel, the root node (:attr:`root`) and the bits of :attr:`tolerance_side`.
         #: A 16-word array made from numpy (not a width-1 one, which Dr.Jit would make a
         #: literal, nor an evaluated one: the buffers may be first uploaded inside a symbolic
         #: loop).
-        tolerance_side = 1.0 if tree.curvature <= NEWTON_FLATNESS else \
-            NEWTON_FLATNESS / tree.curvature
         constants = np.zeros(16, np.uint32)
         constants[0] = tree.root
         constants[1] = np.array([tolerance_side], np.float32).view(np.uint32)[0]
@@ -238,6 +235,16 @@ class Buffers:
         for name, array in zip(cls.ARRAYS, arrays):
             setattr(other, name, array)
         return other
+
+
+def leaf_step_parameters(tree: Tree) -> tuple:
+    """The per-tree values of the leaf step: ``(max_sub_depth, refine, tolerance_side)``, as
+    :class:`Buffers` holds them (see there); also what the native core is built with.
+    ``tolerance_side`` shrinks the acceptance tolerance of a coarse tree's leaves in
+    proportion to their flatness over ``NEWTON_FLATNESS``."""
+    refine = bool(tree.curvature > NEWTON_FLATNESS)
+    return (tree.max_sub_depth, refine,
+            NEWTON_FLATNESS / tree.curvature if refine else 1.0)
 
 
 def _aligned(array):
