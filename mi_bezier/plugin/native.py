@@ -31,6 +31,7 @@ import mitsuba as mi
 
 from ..core import patch as patch_math
 from ..core import patches
+from ..core.jit import run_apart
 from ..exact import build as exact_build
 from ..exact import kernel as exact_kernel
 
@@ -206,7 +207,7 @@ def exact_shape(props, mesh_class, reader):
     if reason:
         warn_fallback(reason)
         return mesh_class(props)
-    from .shape import build_apart, world_matrix  # noqa: PLC0415  (shape imports this module)
+    from .shape import world_matrix  # noqa: PLC0415  (shape imports this module)
     reader._check_properties(props)
     for key in props.keys():
         value = props[key]
@@ -219,7 +220,7 @@ def exact_shape(props, mesh_class, reader):
     source = patches.source(dr.detach(tensor), reader._where, to_world=matrix)
     reader._checked_bounds(source)
     world = source.world()
-    tree = build_apart(lambda: exact_build.build_tree(world))
+    tree = run_apart(lambda: exact_build.build_tree(world))
     children = {key: props[key] for key in props.keys() if isinstance(props[key], mi.Object)}
     return create(tree, world, props.id(), flip_normals=bool(props.get("flip_normals", False)),
                   **children)       # bsdf, interior, exterior
