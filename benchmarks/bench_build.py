@@ -20,11 +20,12 @@ import numpy as np
 
 from mi_bezier import models
 from mi_bezier import load_bpt
+from mi_bezier.models import teapot_path
 from mi_bezier.plugin.shape import plain_mesh
 from mi_bezier.mesh.tessellation import default_max_error, tessellate
 
 ROOT = Path(__file__).resolve().parents[1]
-TEAPOT = ROOT.parent / "shared" / "data" / "teapot.bpt"
+TEAPOT = teapot_path()  # the Newell teapot shipped in the package
 
 
 def median_time(fn, runs):

@@ -20,8 +20,9 @@ from mi_bezier import load_bpt
 from mi_bezier.exact import ExactIntersector
 from mi_bezier.mesh.tessellation import tessellate
 from mi_bezier.plugin.shape import plain_mesh
+from mi_bezier.models import teapot_path
 
-TEAPOT = "/work/shared/data/teapot.bpt"
+TEAPOT = teapot_path()  # the Newell teapot shipped in the package
 
 
 def wavy_grid(n=100):

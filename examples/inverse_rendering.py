@@ -53,9 +53,10 @@ import numpy as np
 import mi_bezier  # LLVM selection and the `bezier` plugin (before the first set_variant)
 import drjit as dr
 import mitsuba as mi
+from mi_bezier.models import teapot_path
 
 ROOT = Path(__file__).resolve().parents[1]
-TEAPOT = ROOT.parent / "shared" / "data" / "teapot.bpt"
+TEAPOT = teapot_path()  # the Newell teapot shipped in the package
 
 #: The parts that move (patch ranges of the Newell teapot: rim 0-3, body 4-11, handle 12-15,
 #: spout 16-19, knob 20-23, lid 24-27, bottom 28-31) and the direction each moves in.

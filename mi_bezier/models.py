@@ -1,5 +1,6 @@
-"""Procedural bicubic Bézier models (pure numpy): revolution shapes, torus, terrain, backdrop,
-and a periodic B-spline torus that is written natively as a RenderMan ``PatchMesh``."""
+"""Bicubic Bézier models (pure numpy): the Newell teapot shipped with the package, and
+procedural ones: revolution shapes, torus, terrain, backdrop, and a periodic B-spline torus
+that is written natively as a RenderMan ``PatchMesh``."""
 
 import argparse
 import math
@@ -9,12 +10,37 @@ import numpy as np
 
 from .core.basis import BSPLINE, patch_mesh
 from .formats import write_patches
+from .formats.bpt import load_bpt
 
 #: Handle length of the cubic Bézier quarter circle, ``4/3 · tan(π/8)``.
 CIRCLE_K = 4.0 / 3.0 * math.tan(math.pi / 8.0)
 
 #: Largest radial error of the 4-arc cubic circle, relative to the radius (always outward).
 CIRCLE_ERROR = 2.73e-4
+
+
+def teapot_path() -> Path:
+    """The Newell teapot's ``.bpt`` file, shipped inside the package (``mi_bezier/data``).
+
+    The 32 bicubic patches of Martin Newell's 1975 model (public data): rim 0-3, body 4-11,
+    handle 12-15, spout 16-19, knob 20-23, lid 24-27, bottom 28-31; ``z`` up, spout towards
+    ``+x``, 3.15 high. Its normals ``∂S/∂u × ∂S/∂v`` point inward: render it with
+    ``flip_normals`` (or a ``twosided`` BSDF). Eight patches have an edge collapsed to a pole.
+
+    Returns:
+        The absolute path of the file (it exists in every install, wheels included), e.g.
+        for ``{"type": "bezier", "filename": str(teapot_path())}``.
+    """
+    return Path(__file__).resolve().parent / "data" / "teapot.bpt"
+
+
+def teapot() -> np.ndarray:
+    """The Newell teapot's control points (the file of :func:`teapot_path`).
+
+    Returns:
+        ``(32, 4, 4, 3)`` float64 ``control_points``.
+    """
+    return load_bpt(teapot_path())
 
 
 def revolution(profile, segments=4, axis="z"):

@@ -2,13 +2,13 @@
     Three Newell teapots (32 bicubic Bezier patches each): glass, gold, and a diffuse checkerboard
     applied through the patches' (u, v).
 
-    Parameters: filename (the .bpt file, relative to this scene: by default the shared data
-    folder next to the repository), spp, res_x, res_y, max_depth, e.g.
+    Parameters: filename (the .bpt file, relative to this scene: by default the teapot shipped
+    in the package, mi_bezier/data/teapot.bpt), spp, res_x, res_y, max_depth, e.g.
         mi-bezier render scenes/teapot_materials.xml -o teapot_materials.png -D spp=16 -D res_x=400 -D res_y=300
     The teapot's z axis is up; its patch normals point inward, hence flip_normals.
 -->
 <scene version="3.0.0">
-    <default name="filename" value="../../shared/data/teapot.bpt"/>
+    <default name="filename" value="../mi_bezier/data/teapot.bpt"/>
     <default name="spp" value="64"/>
     <default name="res_x" value="800"/>
     <default name="res_y" value="400"/>

@@ -15,8 +15,9 @@ from mi_bezier.core.subdivision import UV_SCALE
 from mi_bezier.exact import build
 from mi_bezier.exact.build import EMPTY, LEAF_BIT, LEAF_MASK, build_tree
 from mi_bezier.exact.top_tree import top_tree
+from mi_bezier.models import teapot_path
 
-TEAPOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "teapot.bpt"
+TEAPOT = teapot_path()  # the Newell teapot shipped in the package
 
 
 def teapot():

@@ -6,13 +6,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
-TEAPOT = ROOT.parent / "shared" / "data" / "teapot.bpt"
 
 
-@pytest.mark.skipif(not TEAPOT.is_file(), reason=f"the Newell teapot is not at {TEAPOT}")
 def test01_inverse_rendering_quick(tmp_path):
     result = subprocess.run([sys.executable, str(ROOT / "examples" / "inverse_rendering.py"),
                              "--quick", "--out", str(tmp_path)],

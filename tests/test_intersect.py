@@ -25,8 +25,9 @@ from mi_bezier.exact import ExactIntersector  # noqa: E402
 from mi_bezier.exact.build import COARSE_FLATNESS, NEWTON_FLATNESS  # noqa: E402
 from mi_bezier.mesh.tessellation import tessellate
 from mi_bezier.plugin.shape import plain_mesh
+from mi_bezier.models import teapot_path  # noqa: E402
 
-TEAPOT = "/work/shared/data/teapot.bpt"
+TEAPOT = teapot_path()  # the Newell teapot shipped in the package
 #: The accuracy tests run on a fine tree (leaves Newton solves as they are) and on coarse ones
 #: (curved leaves, which the kernel solves directly where it can prove the root and splits per
 #: ray where it cannot): 0.2 (four leaves per patch of the tori grid, ~45° each; the default

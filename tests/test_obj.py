@@ -21,7 +21,8 @@ from mi_bezier.formats.obj import ObjError, load_obj, parse_obj, write_obj
 from mi_bezier.formats.model import PatchFileError
 
 RNG = np.random.default_rng(7)
-TEAPOT = "/work/shared/data/teapot.bpt"
+from mi_bezier.models import teapot_path
+TEAPOT = teapot_path()  # the Newell teapot shipped in the package
 TOL = 1e-12
 
 

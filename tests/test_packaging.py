@@ -149,6 +149,11 @@ def test01_wheel_holds_every_module_and_the_hook(wheel):
     missing = sorted(sources - names)
     assert not missing, f"the wheel lacks {missing}"
     assert {"mi_bezier_llvm.pth", "mi_bezier_startup.py"} <= names
+    # The package data: the Newell teapot that scenes, examples and tests load, as it is in the
+    # checkout.
+    assert "mi_bezier/data/teapot.bpt" in names
+    assert zipfile.ZipFile(wheel).read("mi_bezier/data/teapot.bpt") == \
+        (REPO / "mi_bezier" / "data" / "teapot.bpt").read_bytes()
     # No module that is not in the source tree (a stale build/ folder, a removed file).
     extra = sorted(n for n in names if n.endswith(".py") and n.startswith("mi_bezier/")
                    and n not in sources)
@@ -225,7 +230,10 @@ RENDER = textwrap.dedent("""
         "patch": {"type": "bezier", "bpt": bpt,
                   "bsdf": {"type": "twosided", "bsdf": {"type": "diffuse"}}},
     })
+    import mi_bezier.models
+    teapot = mi.load_dict({"type": "bezier", "filename": str(mi_bezier.models.teapot_path())})
     result = {"file": mi_bezier.__file__, "startup": __import__("mi_bezier_startup").__file__,
+              "teapot": str(mi_bezier.models.teapot_path()), "teapot_patches": teapot.patch_count,
               "llvm_path": os.environ.get("DRJIT_LIBLLVM_PATH"),
               "llvm_version": list(dr.detail.llvm_version())}
     for name in ("path", "exact_path"):
@@ -240,15 +248,17 @@ RENDER = textwrap.dedent("""
 
 def test03_render_in_fresh_env(fresh_env, tmp_path):
     """`import mitsuba` first, then mi_bezier from the wheel: `path` and `exact_path` render a
-    Bézier patch, on the karellen LLVM (the system's is too old and would abort)."""
+    Bézier patch, on the karellen LLVM (the system's is too old and would abort); the wheel's
+    teapot loads from the installed package."""
     python, site_packages = fresh_env
     libs = _karellen_libs()
     (tmp_path / "render.py").write_text(RENDER)
     out = json.loads(run([python, tmp_path / "render.py"], cwd=tmp_path, timeout=240)
                      .stdout.strip().splitlines()[-1])
-    for key in ("file", "startup"):
+    for key in ("file", "startup", "teapot"):
         assert Path(out[key]).resolve().is_relative_to(site_packages.resolve()), out
         assert not Path(out[key]).resolve().is_relative_to(REPO), out
+    assert out["teapot_patches"] == 32, out
     assert os.path.realpath(out["llvm_path"]) in libs, out
     assert out["llvm_version"][0] >= _llvm.MIN_LLVM_MAJOR, out
     for name in ("path", "exact_path"):

@@ -16,8 +16,9 @@ from mi_bezier import load_bpt
 from mi_bezier.exact import ExactIntersector, kernel, ray_order
 from mi_bezier.exact.build import COARSE_FLATNESS, NEWTON_FLATNESS
 from test_intersect import _rays_in_jit_memory as jit_rays
+from mi_bezier.models import teapot_path
 
-TEAPOT = "/work/shared/data/teapot.bpt"
+TEAPOT = teapot_path()  # the Newell teapot shipped in the package
 COUNT = 2 * ray_order.MIN_RAYS
 
 

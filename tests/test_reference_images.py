@@ -26,6 +26,7 @@ import pytest
 import mi_bezier  # noqa: F401  (before any mi.set_variant)
 from mi_bezier import models
 from mi_bezier.formats import bpt
+from mi_bezier.models import teapot_path
 import mitsuba as mi
 
 import make_references
@@ -34,7 +35,7 @@ from make_references import REFERENCES, Reference, TEST_SEED
 from test_integrators import GRAPHS, f, graph_truth
 
 ROOT = Path(__file__).resolve().parents[1]
-TEAPOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "teapot.bpt"
+TEAPOT = teapot_path()  # the Newell teapot shipped in the package
 #: Seed of the first pass of the native renders (the exact ones use ``TEST_SEED``).
 NATIVE_SEED = 0
 #: Displacement of the perturbed control point, relative to the model's bounding-box diagonal.

@@ -20,8 +20,9 @@ from scipy.spatial.transform import Rotation
 from mi_bezier.formats import PatchFileError, load_patches
 from mi_bezier.formats.bpt import load_bpt
 from mi_bezier.formats.rib import RibError, load_rib, parse_rib, write_rib
+from mi_bezier.models import teapot_path
 
-TEAPOT = "/work/shared/data/teapot.bpt"
+TEAPOT = teapot_path()  # the Newell teapot shipped in the package
 ATOL = 1e-12
 
 

@@ -11,7 +11,8 @@ from mi_bezier import models
 from mi_bezier import load_bpt
 
 SCENES = Path(__file__).parents[1] / "scenes"
-TEAPOT = Path(__file__).parents[2] / "shared/data/teapot.bpt"
+from mi_bezier.models import teapot_path
+TEAPOT = teapot_path()  # the Newell teapot shipped in the package
 TINY = dict(res_x=32, res_y=20, spp=4)
 
 
@@ -42,9 +43,8 @@ def test01_showcase(variant_llvm_ad_rgb):
     assert np.all(image.sum(axis=-1) > 0.0)
 
 
-@pytest.mark.skipif(not TEAPOT.is_file(), reason=f"the Newell teapot is not at {TEAPOT}")
 def test02_teapot(variant_llvm_ad_rgb):
-    # The default `filename` (relative to the scene) must find the shared teapot.
+    # The default `filename` (relative to the scene) finds the teapot shipped in the package.
     scene = mi.load_file(str(SCENES / "teapot.xml"), **TINY)
     shapes = bezier_shapes(scene)
     assert len(shapes) == 2  # teapot and backdrop

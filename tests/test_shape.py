@@ -10,6 +10,7 @@ import mi_bezier  # noqa: F401
 import drjit as dr
 import mitsuba as mi
 from mi_bezier import parse_bpt, write_bpt
+from mi_bezier.models import teapot_path
 
 QUAD = "1\n1 1\n-1 -1 0\n-1 1 0\n1 -1 0\n1 1 0\n"  # the square [-1, 1]^2, normal +z
 
@@ -169,11 +170,7 @@ def test11_control_points_gradient(variant_llvm_ad_rgb):
 def test12_control_points_update_moves_both_backends(variant_llvm_ad_rgb):
     """After an update the vertices lie on the new surface, seams stay welded exactly, and
     the exact intersection follows."""
-    import numpy as np
-    from pathlib import Path
-    teapot = Path(__file__).resolve().parents[2] / "shared" / "data" / "teapot.bpt"
-    if not teapot.is_file():
-        pytest.skip("teapot.bpt not found")
+    teapot = teapot_path()
     shape = mi.load_dict({"type": "bezier", "filename": str(teapot)})
     before = np.array(mi.traverse(shape)["vertex_positions"]).reshape(-1, 3)
     params = mi.traverse(shape)
@@ -290,10 +287,7 @@ def test16_update_keeps_normals_of_coinciding_vertices(variant_llvm_ad_rgb):
     """An update that changes nothing leaves the vertex normals as the tessellation made
     them, also where two vertices coincide with different normals (the teapot's handle meets
     the body: before, both took the body's normal, 114 degrees off)."""
-    from pathlib import Path
-    teapot = Path(__file__).resolve().parents[2] / "shared/data/teapot.bpt"
-    if not teapot.is_file():
-        pytest.skip("no teapot")
+    teapot = teapot_path()
     shape = mi.load_dict({"type": "bezier", "filename": str(teapot)})
     normals = shape.tessellation.normals.copy()
     positions = shape.tessellation.positions.copy()

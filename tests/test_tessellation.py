@@ -13,8 +13,9 @@ import pytest
 import mi_bezier  # noqa: F401  (before any mi.set_variant)
 import mitsuba as mi
 from mi_bezier import load_bpt, tessellate
+from mi_bezier.models import teapot_path
 
-TEAPOT = Path(__file__).resolve().parents[2] / "shared/data/teapot.bpt"
+TEAPOT = teapot_path()  # the Newell teapot shipped in the package
 needs_teapot = pytest.mark.skipif(not TEAPOT.is_file(), reason=f"no teapot at {TEAPOT}")
 
 #: float32 vertex positions add up to a few ulps of the coordinates on top of the certified

@@ -24,8 +24,9 @@ from mi_bezier.exact.top_tree import SAH_ALL_CUTS, SAH_BINS, SAH_EXTRA_LEVELS, s
 
 sys.path.insert(0, os.path.dirname(__file__))
 import top_tree_reference as reference  # noqa: E402
+from mi_bezier.models import teapot_path  # noqa: E402
 
-TEAPOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "teapot.bpt"
+TEAPOT = teapot_path()  # the Newell teapot shipped in the package
 
 #: Id of the root in these tests (item references carry :data:`LEAF_BIT`, nodes do not).
 FIRST_ID = 1000

@@ -10,7 +10,6 @@ both evaluations run in float64 with a few dozen operations per value, so they a
 hundred ulps of the coordinates' size: ``TOL = 1e-12`` for coordinates of size about 10.
 """
 
-import os
 import sys
 from math import comb
 
@@ -26,10 +25,9 @@ from mi_bezier.formats import load_patches  # noqa: E402
 from mi_bezier.formats.bpt import load_bpt  # noqa: E402
 from mi_bezier.formats.model import PatchFileError  # noqa: E402
 from mi_bezier.formats.usd import UsdError, load_usd, write_usd  # noqa: E402
+from mi_bezier.models import teapot_path  # noqa: E402
 
-TEAPOT = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "teapot.bpt")
-if not os.path.exists(TEAPOT):
-    TEAPOT = "/work/shared/data/teapot.bpt"
+TEAPOT = teapot_path()  # the Newell teapot shipped in the package
 
 TOL = 1e-12
 LOCAL = np.linspace(0.0, 1.0, 5)          # local (s, t) samples per patch, corners included

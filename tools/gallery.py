@@ -18,11 +18,12 @@ import mi_bezier  # noqa: F401  (LLVM selection, plugins)
 import drjit as dr
 import mitsuba as mi
 import numpy as np
+from mi_bezier.models import teapot_path
 
 ROOT = Path(__file__).resolve().parents[1]
 RENDERS = ROOT / "renders"
 OUT = RENDERS
-TEAPOT = ROOT.parent / "shared" / "data" / "teapot.bpt"
+TEAPOT = teapot_path()  # the Newell teapot shipped in the package
 
 #: name -> (scene file, width, height, spp)
 SCENES = {
