@@ -13,8 +13,12 @@ free-form ``.obj``, ``.usd`` / ``.usda`` / ``.usdc`` / ``.usdz``.
     mi-bezier bench [NAME ...]
 
 Every command takes ``--debug`` (show tracebacks). Errors in the input (a missing file, bad XML,
-a malformed patch file, an error reported by Mitsuba's loader) print one line
-``mi-bezier: error: ...`` on stderr and exit with status 1; usage errors exit with status 2.
+a malformed patch file, patches or parameters mi_bezier refuses, an error Mitsuba reports
+about the scene while loading it) print one line ``mi-bezier: error: ...`` on stderr and exit
+with status 1; usage errors exit with status 2. Anything else is a bug: one line
+``mi-bezier: internal error: ...`` that says so, and status 3 (``--debug`` shows its
+traceback). Output into a pipe that closes early (``mi-bezier info X | head``) ends quietly,
+with status 141 as from ``SIGPIPE``.
 
 ``render`` details:
 
@@ -40,6 +44,8 @@ a malformed patch file, an error reported by Mitsuba's loader) print one line
 from __future__ import annotations
 
 import argparse
+import builtins
+import os
 import re
 import signal
 import subprocess
@@ -51,7 +57,9 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .formats import PatchFileError, load_patches, write_patches
+from .core import patches
+from .core.errors import InputError
+from .formats import load_patches, write_patches
 from .core.edges import EDGE_NAMES, edge_statistics
 from .mesh.export import write_mesh
 from .mesh.tessellation import DEFAULT_RELATIVE_ERROR, default_max_error, tessellate
@@ -63,10 +71,17 @@ DEFAULT_PASS_SPP = 16
 RESOLUTION_DEFAULTS = (("res_x", "res_y"), ("resx", "resy"), ("width", "height"))
 #: Scripts ``bench`` runs from the repository's ``benchmarks/`` folder, when present.
 BENCHMARKS = ("bench_build.py", "bench_intersect.py", "bench_exact.py", "bench_scale.py")
+#: Exit statuses (besides 0, and argparse's 2 for usage errors).
+STATUS_INPUT, STATUS_INTERNAL, STATUS_BROKEN_PIPE, STATUS_INTERRUPTED = 1, 3, 141, 130
+#: What the user can mend, reported as one line ``error: ...``: input mi_bezier refuses,
+#: files that cannot be read or written, optional packages that are not installed. Any other
+#: exception is a bug.
+USER_ERRORS = (InputError, OSError, ImportError)
 
 
-class CliError(Exception):
-    """An error in the user's input: reported as one line, exit status 1."""
+class CliError(InputError):
+    """An error in the user's input found by the command line itself (or reported by Mitsuba
+    about a scene): one line, exit status 1."""
 
 
 def main(argv=None) -> int:
@@ -76,8 +91,8 @@ def main(argv=None) -> int:
         argv: the arguments without the program name; default ``sys.argv[1:]``.
 
     Returns:
-        The exit status: 0 on success, 1 for errors in the input, 2 for usage errors,
-        130 when interrupted.
+        The exit status: 0 on success, 1 for errors in the input, 2 for usage errors, 3 for
+        internal errors (bugs), 130 when interrupted, 141 when the output pipe closed.
     """
     parser = _parser()
     try:
@@ -90,18 +105,28 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 2
     try:
-        return args.run(args)
-    except (CliError, PatchFileError, ValueError, RuntimeError, OSError, ImportError,
-            ET.ParseError) as e:
+        status = args.run(args)
+        sys.stdout.flush()  # a closed pipe shows here, while it can still be handled
+        return status
+    except BrokenPipeError:  # the reader of stdout is gone (`| head`): nothing to report
+        _discard_stdout()
+        return STATUS_BROKEN_PIPE
+    except USER_ERRORS as e:
         if args.debug:
             raise
         print(f"{PROG}: error: {_one_line(e)}", file=sys.stderr)
-        return 1
+        return STATUS_INPUT
     except KeyboardInterrupt:
         if args.debug:
             raise
         print(f"\n{PROG}: interrupted", file=sys.stderr)
-        return 130
+        return STATUS_INTERRUPTED
+    except Exception as e:
+        if args.debug:
+            raise
+        print(f"{PROG}: internal error: {_one_line(e, with_type=True)} (a bug in mi_bezier: "
+              "rerun with --debug for the traceback, and please report it)", file=sys.stderr)
+        return STATUS_INTERNAL
 
 
 # ---- Argument parsing ----
@@ -232,35 +257,40 @@ def _suffix_checker(*suffixes):
 def _run_render(args) -> int:
     scene_path = _existing_file(args.scene)
     mi = _set_variant(args.variant)
-    declared = _declared_defaults(scene_path)
+    declared = _scene_defaults(scene_path)
     defaults = dict(args.define)
     resize = None
     if args.spp is not None and "spp" in declared:
         defaults["spp"] = str(args.spp)
     if args.res is not None:
-        names = next((pair for pair in RESOLUTION_DEFAULTS if set(pair) <= declared), None)
+        names = next((pair for pair in RESOLUTION_DEFAULTS if set(pair) <= declared.keys()),
+                     None)
         if names:
             defaults[names[0]], defaults[names[1]] = (str(n) for n in args.res)
         else:
             resize = args.res
 
     started = time.perf_counter()
-    scene = mi.load_file(str(scene_path), **defaults)
+    scene = _mitsuba_load(mi.load_file, str(scene_path), **defaults)
     if not scene.sensors():
         raise CliError(f"{scene_path}: the scene has no sensor")
     sensor = scene.sensors()[0]
     if resize is not None:
         _resize_film(mi, sensor, *resize)
     integrator = scene.integrator()
+    # Named by its plugin name, as the scene or --integrator names it (a Python plugin's
+    # class_name() is its base class).
     if args.integrator or integrator is None:  # mi.render needs one: "path" by default
-        integrator = mi.load_dict({"type": args.integrator or "path"})
+        integrator_name = args.integrator or "path"
+        integrator = _mitsuba_load(mi.load_dict, {"type": integrator_name})
+    else:
+        integrator_name = _integrator_type(scene_path, {**declared, **defaults})
     if args.max_error_px is not None:
         from .plugin.camera import tessellate_for_sensor
         counts = tessellate_for_sensor(scene, args.max_error_px, sensor)
         before, after = (sum(c[k] for c in counts.values()) for k in (0, 1))
-        print(f"{scene_path.name}: re-tessellated {len(counts)} bezier shape"
-              f"{'s' * (len(counts) != 1)} for {args.max_error_px:g} px: {before} -> {after} "
-              "triangles", file=sys.stderr)
+        print(f"{scene_path.name}: re-tessellated {_count(len(counts), 'bezier shape')} for "
+              f"{args.max_error_px:g} px: {before} -> {after} triangles", file=sys.stderr)
     loaded = time.perf_counter() - started
 
     spp = args.spp or sensor.sampler().sample_count()
@@ -268,9 +298,9 @@ def _run_render(args) -> int:
     if spp % args.pass_spp:
         passes.append(spp % args.pass_spp)
     width, height = (int(n) for n in sensor.film().crop_size())
-    plural = "es" if len(passes) != 1 else ""
-    print(f"{scene_path.name}: {width}x{height}, {spp} spp in {len(passes)} pass{plural}, "
-          f"integrator {integrator.class_name()}, variant {args.variant} "
+    print(f"{scene_path.name}: {width}x{height}, {spp} spp in "
+          f"{_count(len(passes), 'pass', 'passes')}, integrator "
+          f"{integrator_name or integrator.class_name()}, variant {args.variant} "
           f"(loaded in {loaded:.2f} s)", file=sys.stderr)
 
     def render_pass(index, pass_spp):
@@ -413,8 +443,11 @@ def _run_convert(args) -> int:
         if args.max_error is not None or args.relative_error is not None:
             raise CliError("--max-error and --relative-error apply to meshes, not --patches")
         write_patches(args.output, control_points)
-        print(f"wrote {args.output}: {control_points.shape[0]} bicubic patches of {path.name}")
+        print(f"wrote {args.output}: "
+              f"{_count(control_points.shape[0], 'bicubic patch', 'bicubic patches')} of "
+              f"{path.name}")
         return 0
+    control_points = _renderable(control_points, path)
     if not args.output.lower().endswith((".ply", ".obj")):
         raise CliError(f"{args.output}: a mesh is written as .ply or .obj (use --patches to "
                        "write patch files)")
@@ -425,7 +458,7 @@ def _run_convert(args) -> int:
     else:
         max_error = default_max_error(control_points)
     started = time.perf_counter()
-    mesh = tessellate(control_points, max_error)
+    mesh = tessellate(control_points, max_error, where=str(path))
     built = time.perf_counter() - started
     write_mesh(args.output, mesh, comment=(
         f"mi_bezier {__version__}: {control_points.shape[0]} patches of {path.name}, "
@@ -445,22 +478,22 @@ def _run_info(args) -> int:
         if args.define:
             raise CliError("-D applies to scene files only")
         model = load_patches(path)
-        _describe(path.name, model.control_points)
+        _describe(path.name, _renderable(model.control_points, path))
         if model.groups:
             print(f"  groups:          {len(model.groups)}" + _listing(
                 f"{name}: {count}" for name, (_, count) in model.groups.items()))
         if model.skipped:
             total = sum(model.skipped.values())
             counts = sorted(model.skipped.items(), key=lambda kv: -kv[1])
-            print(f"  skipped:         {total} statement{'s' * (total != 1)} without patch "
+            print(f"  skipped:         {_count(total, 'statement')} without patch "
                   "geometry" + _listing((f"{key} x{n}" for key, n in counts), limit=12))
         return 0
     mi = _set_variant(args.variant)
-    _declared_defaults(path)  # a clear message for malformed XML
-    scene = mi.load_file(str(path), **dict(args.define))
+    _scene_defaults(path)  # a clear message for malformed XML
+    scene = _mitsuba_load(mi.load_file, str(path), **dict(args.define))
     from .plugin.shape import is_bezier
     shapes = [s for s in scene.shapes() if is_bezier(s)]
-    print(f"{path.name}: {len(shapes)} bezier shape{'s' * (len(shapes) != 1)}")
+    print(f"{path.name}: {_count(len(shapes), 'bezier shape')}")
     for k, shape in enumerate(shapes):
         name = f"shape '{shape.id()}'" if shape.id() else f"bezier shape {k}"
         print()
@@ -474,7 +507,7 @@ def _describe(name, control_points, max_error=None):
     default = default_max_error(cp)
     max_error = default if max_error is None else max_error
     started = time.perf_counter()
-    mesh = tessellate(cp, max_error)
+    mesh = tessellate(cp, max_error, where=name)
     built = time.perf_counter() - started
     edges = edge_statistics(cp)
     lo, hi = cp.reshape(-1, 3).min(0), cp.reshape(-1, 3).max(0)
@@ -484,7 +517,7 @@ def _describe(name, control_points, max_error=None):
         f" (default: {DEFAULT_RELATIVE_ERROR:g} of the diagonal)"
         if np.isclose(max_error, default, rtol=1e-12, atol=0.0) else "")
 
-    print(f"{name}: {cp.shape[0]} patches")
+    print(f"{name}: {_count(cp.shape[0], 'patch', 'patches')}")
     print(f"  bounding box:    min {_vector(lo)}  max {_vector(hi)}  diagonal "
           f"{np.linalg.norm(hi - lo):.4g} (of the control points)")
     print(f"  collapsed edges: {len(edges['collapsed'])}"
@@ -557,21 +590,107 @@ def _existing_file(name) -> Path:
 
 
 def _set_variant(variant):
+    """Set the Mitsuba variant ``variant``, or refuse it in one sentence: unknown, or built
+    into Mitsuba but without a Dr.Jit backend here (``cuda_*`` without an NVIDIA GPU:
+    setting it would work, and the first kernel fail inside Dr.Jit)."""
+    import drjit as dr
     import mitsuba as mi
-    if variant not in mi.variants():
-        raise CliError(f"unknown or unavailable Mitsuba variant '{variant}' "
-                       f"(available: {', '.join(mi.variants())})")
+    backends = {"llvm": dr.JitBackend.LLVM, "cuda": dr.JitBackend.CUDA}
+    runnable = [v for v in mi.variants()
+                if v.split("_")[0] not in backends or dr.has_backend(backends[v.split("_")[0]])]
+    here = f"variants that run here: {', '.join(runnable)}"
+    if variant not in runnable:
+        if variant not in mi.variants():
+            raise CliError(f"unknown Mitsuba variant '{variant}' ({here})")
+        need = ("an NVIDIA GPU with a CUDA driver" if variant.startswith("cuda")
+                else "a usable libLLVM for Dr.Jit")
+        raise CliError(f"variant '{variant}' needs {need}, which this machine lacks ({here})")
     mi.set_variant(variant)
     return mi
 
 
-def _declared_defaults(path) -> set:
-    """Names of the ``<default>`` parameters a scene file declares (parses the XML)."""
+def _mitsuba_load(load, *args, **kwargs):
+    """``load(*args, **kwargs)`` (``mi.load_file``, ``mi.load_dict``) with the errors Mitsuba
+    reports about the scene as :class:`CliError`: its own (an unknown plugin, bad XML, a
+    missing file), and those a plugin raised of the types in :data:`USER_ERRORS` or as
+    ``RuntimeError`` (Mitsuba's property errors reach Python plugins so). Other exceptions
+    of plugins come through as they are: bugs."""
+    try:
+        return load(*args, **kwargs)
+    except RuntimeError as e:
+        raised = _plugin_exception(str(e))
+        if raised is None or issubclass(raised, USER_ERRORS + (RuntimeError,)):
+            raise CliError(str(e)) from e
+        raise
+
+
+def _plugin_exception(text):
+    """The class of the Python exception whose traceback is in Mitsuba's message ``text``,
+    ``Exception`` when it cannot be told, or ``None`` for a message of Mitsuba's own (no
+    traceback). The last line names the class only (nanobind writes ``type.__name__``): it
+    is looked up among the built-in exceptions and the subclasses of the user-facing ones."""
+    _, marker, trace = text.partition("Traceback (most recent call last):")
+    if not marker:
+        return None
+    last = [line for line in trace.splitlines() if line.strip() and not line[0].isspace()]
+    name = last[-1].partition(":")[0].strip().rpartition(".")[2] if last else ""
+    found = getattr(builtins, name, None)
+    if isinstance(found, type) and issubclass(found, BaseException):
+        return found
+    pending = list(USER_ERRORS)
+    while pending:
+        cls = pending.pop()
+        if cls.__name__ == name:
+            return cls
+        pending += cls.__subclasses__()
+    return Exception
+
+
+def _scene_defaults(path) -> dict:
+    """``{name: value}`` of the ``<default>`` parameters a scene file declares (parses the
+    XML)."""
     try:
         root = ET.parse(path).getroot()
     except ET.ParseError as e:
         raise CliError(f"{path}: malformed XML: {e}") from None
-    return {element.get("name") for element in root.iter("default") if element.get("name")}
+    return {element.get("name"): element.get("value", "") for element in root.iter("default")
+            if element.get("name")}
+
+
+def _integrator_type(path, defaults) -> str | None:
+    """The plugin name of the scene's ``<integrator>`` (a ``$name`` resolved in
+    ``defaults``), or ``None`` where the file does not say it (an integrator included from
+    another file)."""
+    element = ET.parse(path).getroot().find("integrator")
+    name = None if element is None else element.get("type")
+    if name and name.startswith("$"):
+        name = defaults.get(name[1:])
+    return name or None
+
+
+def _renderable(control_points, path) -> np.ndarray:
+    """A file's patches, refused (naming the file) where the plugin would refuse them: values
+    beyond float32, which both backends use, or all one point."""
+    control_points = patches.validate(control_points, str(path), copy=False)
+    patches.check_extent(*patches.source(control_points).bounds(), str(path))
+    return control_points
+
+
+def _count(n, noun, plural=None) -> str:
+    """``'1 patch'``, ``'2 patches'``: ``n`` and the noun in its number."""
+    return f"{n} {noun if n == 1 else plural or noun + 's'}"
+
+
+def _discard_stdout():
+    """Point stdout at ``os.devnull``, so that the interpreter's last flush at exit cannot
+    fail again on a closed pipe (the way Python's documentation of ``SIGPIPE`` advises)."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # no file descriptor (a captured stream): nothing to flush
+        pass
+    finally:
+        os.close(devnull)
 
 
 def _diagonal(control_points) -> float:
@@ -586,16 +705,23 @@ def _warn_if_uncertified(mesh):
               file=sys.stderr)
 
 
-def _one_line(error) -> str:
-    """An exception as one readable line (Mitsuba's messages span lines and name C++ files)."""
+def _one_line(error, with_type: bool = False) -> str:
+    """An exception as one readable line (Mitsuba's messages span lines and name C++ files),
+    prefixed by its type with ``with_type`` (for internal errors)."""
     text = str(error) or type(error).__name__
     if isinstance(error, OSError) and error.filename and error.strerror:
         text = f"{error.filename}: {error.strerror}"
     # A Python plugin's exception reaches us inside Mitsuba's message with its traceback:
-    # keep Mitsuba's context and the exception's own last line.
+    # keep Mitsuba's context and the exception's own last line, without its type unless
+    # asked for.
     head, marker, trace = text.partition("Traceback (most recent call last):")
     if marker:
         last = [line for line in trace.splitlines() if line.strip() and not line[0].isspace()]
-        text = head + (last[-1] if last else "")
+        last = last[-1] if last else ""
+        if not with_type:
+            last = re.sub(r"^[\w.]+: ", "", last)
+        text = head + last
+    elif with_type:
+        text = f"{type(error).__name__}: {text}"
     text = re.sub(r"\[[\w.]+\.(?:cpp|h|py):\d+\]\s*", "", text)
     return " ".join(text.split())

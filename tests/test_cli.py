@@ -3,6 +3,7 @@
 ``variant_llvm_ad_rgb`` comes from ``conftest.py``; ``main`` sets that variant itself too.
 """
 
+import os
 import signal
 import subprocess
 import sys
@@ -15,10 +16,9 @@ import mi_bezier  # noqa: F401  (first: selects libLLVM, registers the plugin)
 import mitsuba as mi
 from mi_bezier import cli
 from mi_bezier import write_bpt
+from mi_bezier.models import teapot_path
 
-TEAPOT = Path(__file__).resolve().parents[2] / "shared/data/teapot.bpt"
-needs_teapot = pytest.mark.skipif(not TEAPOT.is_file(),
-                                  reason=f"the Newell teapot is not at {TEAPOT}")
+TEAPOT = teapot_path()  # the Newell teapot shipped in the package
 
 SCENE = """<scene version="3.0.0">
     {defaults}
@@ -139,7 +139,6 @@ def test02_convert_obj_counts(variant_llvm_ad_rgb, bpt, tmp_path, capsys):
 
 # ---- info ----
 
-@needs_teapot
 def test03_info_teapot(capsys):
     status, text, _ = run(capsys, "info", TEAPOT)
     assert status == 0
@@ -195,15 +194,22 @@ def test06_render_resize_film_and_integrator(variant_llvm_ad_rgb, bpt, tmp_path,
     status, text, err = run(capsys, "render", scene, "-o", out, "--res", "12x8", "--spp", "3",
                             "--pass-spp", "2", "--integrator", "direct")
     assert status == 0, err
-    assert "3 spp in 2 passes" in err and "DirectIntegrator" in err
+    assert "3 spp in 2 passes" in err and "integrator direct," in err
     image = read_exr(out)
     assert image.shape == (8, 12, 3) and np.all(np.isfinite(image))
 
-    # The resized film renders what the scene declaring that size renders.
-    reference = scene_file(tmp_path, bpt, width=12, height=8, name="reference.xml")
-    reference = mi.render(mi.load_file(str(reference)),
-                          integrator=mi.load_dict({"type": "direct"}), spp=2, seed=0)
-    assert np.allclose(np.array(reference).mean(), image.mean(), rtol=0.3)
+    # The resized film renders what the scene declaring that size renders, pixel by pixel:
+    # the same camera rays (a wrong aspect ratio or field of view moves the patch in the
+    # frame) and the same samples (passes of 2 and 1 spp, seeds 0 and 1).
+    reference = mi.load_file(str(scene_file(tmp_path, bpt, width=12, height=8,
+                                            name="reference.xml")))
+    direct = mi.load_dict({"type": "direct"})
+    passes = [np.array(mi.render(reference, integrator=direct, spp=spp, seed=seed),
+                       dtype=np.float64) * spp for seed, spp in enumerate((2, 1))]
+    expected = (passes[0] + passes[1]) / 3
+    assert expected.shape == image.shape
+    assert np.allclose(image, expected, rtol=1e-5, atol=1e-6)
+    assert expected.std() > 0.05 * expected.mean()  # the frame is not uniform: rays matter
 
 
 def test07_interrupt_keeps_finished_passes():
@@ -296,7 +302,7 @@ def test11_info_and_mesh_of_other_formats(variant_llvm_ad_rgb, tmp_path, capsys)
                    f'Patch "bicubic" "P" [{rows}]\nSphere 1 -1 1 360\nWorldEnd\n')
     status, text, err = run(capsys, "info", rib)
     assert status == 0, err
-    assert "1 patches" in text and "skipped" in text
+    assert "1 patch\n" in text and "skipped" in text
     for request in ("Display", "Projection", "LightSource", "Surface", "Sphere"):
         assert request in text
     status, text, err = run(capsys, "convert", rib, "-o", tmp_path / "mesh.ply")
@@ -310,3 +316,152 @@ def test11_info_and_mesh_of_other_formats(variant_llvm_ad_rgb, tmp_path, capsys)
     status, _, err = run(capsys, "info", bad)
     assert_one_line_error(status, err)
     assert "bad.rib:2" in err
+
+
+# ---- Messages as good as the plugin's (issue 21, item 4) ----
+
+def write_points(path, points):
+    """A one-patch bicubic .bpt file with the given 16 points."""
+    path.write_text("1\n3 3\n" + "\n".join(" ".join(repr(float(c)) for c in p) for p in points)
+                    + "\n")
+    return path
+
+
+def plugin_message(filename):
+    """The last line of the plugin's own error for a file (what `mi.load_dict` reports)."""
+    with pytest.raises(RuntimeError) as error:
+        mi.load_dict({"type": "bezier", "filename": str(filename)})
+    return str(error.value).strip().splitlines()[-1]
+
+
+def test12_refused_patches_named_as_the_plugin_names_them(variant_llvm_ad_rgb, tmp_path,
+                                                          capsys):
+    """A .bpt whose points all coincide and one with a coordinate beyond float32: `info` and
+    `convert` refuse them in one line that names the file and says what the plugin says."""
+    point = write_points(tmp_path / "point.bpt", [(1.0, 2.0, 3.0)] * 16)
+    huge = write_points(tmp_path / "huge.bpt", [(i, j, 1e39 if i == j == 1 else 0.0)
+                                                for i in range(4) for j in range(4)])
+    for path, problem in ((point, "all control points are one point (1.0, 2.0, 3.0)"),
+                          (huge, "control_points of patch 0 exceed the float32 range")):
+        assert problem in plugin_message(path)
+        for args in (("info", path), ("convert", path, "-o", tmp_path / "out.ply")):
+            status, _, err = run(capsys, *args)
+            assert_one_line_error(status, err)
+            assert f"{path}: {problem}" in err, err
+
+
+def test13_exact_integrators_in_a_scalar_variant(variant_llvm_ad_rgb, bpt, tmp_path, capsys):
+    """`exact_path` / `exact_aov` in a scalar variant say that they need a JIT variant, from
+    Python and from the command line (not 'Plugin "exact_path" not found')."""
+    try:
+        mi.set_variant("scalar_rgb")
+        for name in ("exact_path", "exact_aov"):
+            with pytest.raises(RuntimeError, match=f"{name} needs a JIT variant"):
+                mi.load_dict({"type": name})
+    finally:
+        mi.set_variant("llvm_ad_rgb")
+    status, _, err = run(capsys, "render", scene_file(tmp_path, bpt), "-o", tmp_path / "x.png",
+                         "--variant", "scalar_rgb", "--integrator", "exact_path")
+    assert_one_line_error(status, err)
+    assert "exact_path needs a JIT variant (llvm_* or cuda_*" in err and "scalar_rgb" in err
+
+
+def test14_variants_that_cannot_run_here(variant_llvm_ad_rgb, bpt, tmp_path, capsys):
+    """An unknown variant lists the variants that run on this machine; a CUDA variant
+    without a GPU is refused before Dr.Jit fails."""
+    import drjit as dr
+    scene = scene_file(tmp_path, bpt)
+    status, _, err = run(capsys, "render", scene, "-o", tmp_path / "x.png", "--variant",
+                         "nonsense")
+    assert_one_line_error(status, err)
+    listed = err.split("variants that run here: ", 1)[1].rstrip(")\n").split(", ")
+    assert "llvm_ad_rgb" in listed and "scalar_rgb" in listed
+    assert set(listed) <= set(mi.variants())
+    if dr.has_backend(dr.JitBackend.CUDA):
+        assert "cuda_ad_rgb" in listed
+        return
+    assert not any(v.startswith("cuda") for v in listed), listed
+    status, _, err = run(capsys, "info", scene, "--variant", "cuda_ad_rgb")
+    assert_one_line_error(status, err)
+    assert "variant 'cuda_ad_rgb' needs an NVIDIA GPU" in err
+
+
+def test15_render_header_names_the_plugin(variant_llvm_ad_rgb, bpt, tmp_path, capsys):
+    """The header names the integrator as the scene does (`$name` defaults resolved), or as
+    --integrator does: `exact_path`, not its base class `SamplingIntegrator`."""
+    text = SCENE.format(defaults='<default name="integrator" value="exact_path"/>', spp=2,
+                        width=8, height=6, bpt=bpt.as_posix())
+    scene = tmp_path / "exact.xml"
+    scene.write_text(text.replace('<integrator type="path"/>',
+                                  '<integrator type="$integrator"/>'))
+    for extra, name in (((), "exact_path"), (("-D", "integrator=path"), "path"),
+                        (("--integrator", "exact_aov"), None)):
+        status, _, err = run(capsys, "render", scene, "-o", tmp_path / "x.exr", *extra)
+        if name is None:  # exact_aov needs its `aovs`: Mitsuba's message, one line
+            assert_one_line_error(status, err)
+            assert 'Property "aovs" cannot be found' in err
+            continue
+        assert status == 0, err
+        assert f"integrator {name}, variant llvm_ad_rgb" in err, err
+
+
+def test16_closed_pipe_ends_quietly(bpt):
+    """`mi-bezier info X | head` where the reader is gone before anything is written: no
+    "[Errno 32] Broken pipe", no traceback, status 141 (as SIGPIPE would give)."""
+    read, write = os.pipe()
+    os.close(read)  # the reader is gone before the program writes a byte
+    try:
+        result = subprocess.run([sys.executable, "-m", "mi_bezier", "info", str(bpt)],
+                                stdout=write, stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(write)
+    assert result.stderr == ""
+    assert result.returncode == cli.STATUS_BROKEN_PIPE
+
+
+def test17_counts_in_the_singular(tmp_path, capsys):
+    """One patch is "1 patch" (info, convert --patches)."""
+    one = write_points(tmp_path / "one.bpt", [(i, j, 0.1 * i * j) for i in range(4)
+                                              for j in range(4)])
+    status, text, _ = run(capsys, "info", one)
+    assert status == 0 and "one.bpt: 1 patch\n" in text
+    status, text, _ = run(capsys, "convert", one, "-o", tmp_path / "one.rib", "--patches")
+    assert status == 0 and "1 bicubic patch of one.bpt" in text
+
+
+# ---- Input errors and internal errors (issue 24, item 8) ----
+
+def test18_internal_errors_are_labelled(variant_llvm_ad_rgb, bpt, tmp_path, capsys,
+                                        monkeypatch):
+    """An exception that is not an input error (here a bare ValueError from inside the
+    tessellation, and an exception of the shape while Mitsuba loads a scene) is reported as
+    a bug in one line with a --debug hint and status 3; --debug raises it."""
+    def broken(*args, **kwargs):
+        raise ValueError("boom")
+    monkeypatch.setattr(cli, "tessellate", broken)
+    status, _, err = run(capsys, "info", bpt)
+    assert status == cli.STATUS_INTERNAL
+    assert err.strip().splitlines() == [err.strip()]
+    assert err.startswith("mi-bezier: internal error: ValueError: boom")
+    assert "bug" in err and "--debug" in err
+    with pytest.raises(ValueError, match="boom"):
+        cli.main(["info", str(bpt), "--debug"])
+
+    import mi_bezier.plugin.shape as shape_module
+
+    def crash(*args, **kwargs):
+        raise ZeroDivisionError("inside the shape")
+    monkeypatch.setattr(shape_module, "tessellate", crash)
+    status, _, err = run(capsys, "render", scene_file(tmp_path, bpt), "-o", tmp_path / "x.png")
+    assert status == cli.STATUS_INTERNAL
+    assert "internal error" in err and "ZeroDivisionError: inside the shape" in err
+    assert err.strip().splitlines() == [err.strip()] and "Traceback" not in err
+
+
+def test19_far_too_small_tolerance_named_at_once(bpt, tmp_path, capsys):
+    """`convert --max-error 1e-12` is refused before any subdivision, in one line naming the
+    file (the tolerance check itself: tests/test_input_errors.py)."""
+    status, _, err = run(capsys, "convert", bpt, "-o", tmp_path / "x.ply", "--max-error",
+                         "1e-12")
+    assert_one_line_error(status, err)
+    assert f"{bpt}: max_error 1e-12 is far too small" in err

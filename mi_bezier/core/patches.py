@@ -21,6 +21,7 @@ import drjit as dr
 import numpy as np
 
 from . import patch as patch_math
+from .errors import InputError
 
 #: Floats per patch in a flat buffer: 16 points × 3 coordinates.
 FLOATS_PER_PATCH = 48
@@ -33,8 +34,10 @@ def validate(control_points, where: str = "control_points", copy: bool = True,
     """Control points as a float64 ``(N, 4, 4, 3)`` array, checked.
 
     Args:
-        control_points: an array-like (numpy, ``mi.TensorXf``, nested lists); a flat array of
-            ``48 N`` numbers is taken as ``N`` patches.
+        control_points: an array-like (numpy, ``mi.TensorXf``, nested lists) of shape
+            ``(N, 4, 4, 3)``, ``N >= 1``: that shape and no other (a flat buffer of ``48 N``
+            numbers or an ``(N, 16, 3)`` array is refused, so that a layout mistake cannot
+            pass as patches; ``.reshape(-1, 4, 4, 3)`` them).
         where: what to name in error messages (a shape, a file).
         copy: ``False`` returns ``control_points`` itself when it already is a C-contiguous
             float64 ``(N, 4, 4, 3)`` array (large models, 384 MB per 10^6 patches, are then
@@ -47,8 +50,8 @@ def validate(control_points, where: str = "control_points", copy: bool = True,
         A float64 array of shape ``(N, 4, 4, 3)``, ``N >= 1``.
 
     Raises:
-        ValueError: not numbers, wrong shape, no patches, or values that are not finite or
-            beyond the float32 range (naming the first bad patch).
+        InputError: not numbers, another shape, no patches, or values that are not finite
+            or beyond the float32 range (naming the first bad patch).
     """
     array = control_points
     if copy or not (isinstance(array, np.ndarray) and array.dtype == np.float64
@@ -56,7 +59,7 @@ def validate(control_points, where: str = "control_points", copy: bool = True,
         try:
             array = np.array(control_points, dtype=np.float64)
         except (TypeError, ValueError) as e:
-            raise ValueError(f"{where}: control_points must be an array of numbers "
+            raise InputError(f"{where}: control_points must be an array of numbers "
                              f"({e})") from None
     return _checked(array, where, float32_range)
 
@@ -165,12 +168,12 @@ def source(control_points, where: str = "control_points", to_world=None) -> Cont
         control_points: a :class:`ControlPoints` (returned as it is, ``to_world`` must then be
             ``None``), a C-contiguous float32 or float64 numpy array (kept, not copied), a
             Dr.Jit / ``mi.TensorXf`` tensor (read through its numpy view), or any array-like
-            (converted to float64); a flat array of ``48 N`` numbers is taken as ``N`` patches.
+            (converted to float64); of shape ``(N, 4, 4, 3)`` (see :func:`validate`).
         where: what to name in error messages.
         to_world: optional ``(4, 4)`` affine matrix from the array's space to world space.
 
     Raises:
-        ValueError: as :func:`validate`.
+        InputError: as :func:`validate`.
     """
     if isinstance(control_points, ControlPoints):
         if to_world is not None:
@@ -188,6 +191,18 @@ def source(control_points, where: str = "control_points", to_world=None) -> Cont
             and array.flags.c_contiguous):
         return ControlPoints(validate(array, where), to_world)
     return ControlPoints(_checked(array, where), to_world, owner)
+
+
+def check_extent(lo, hi, where: str = "control_points") -> None:
+    """Refuse a model whose control points are all one point (bounding box ``(lo, hi)``):
+    every patch is that point, there is nothing to tessellate or intersect.
+
+    Raises:
+        InputError: naming ``where`` and the point.
+    """
+    if not np.any(np.asarray(hi) > np.asarray(lo)):
+        raise InputError(f"{where}: all control points are one point "
+                         f"{tuple(float(x) for x in lo)}: nothing to render")
 
 
 def flat_buffer(control_points) -> np.ndarray:
@@ -259,13 +274,13 @@ def surface(P, u, v, scale):
 
 
 def _checked(array, where, float32_range=True):
-    """``array`` (a float numpy array) reshaped to ``(N, 4, 4, 3)`` and checked (finite, and
-    with ``float32_range`` within it)."""
-    if array.ndim == 1 and array.size % FLOATS_PER_PATCH == 0:
-        array = array.reshape(-1, 4, 4, 3)
+    """``array`` (a float numpy array), checked: shape ``(N, 4, 4, 3)``, finite, and with
+    ``float32_range`` within it."""
     if array.ndim != 4 or array.shape[1:] != (4, 4, 3) or array.shape[0] == 0:
-        raise ValueError(f"{where}: control_points must have shape (N, 4, 4, 3) with N >= 1, "
-                         f"got {array.shape}")
+        hint = " (48 numbers per patch in the order P[patch][i][j][xyz]: .reshape(-1, 4, 4, 3))" \
+            if array.size and array.size % FLOATS_PER_PATCH == 0 else ""
+        raise InputError(f"{where}: control_points must have shape (N, 4, 4, 3) with N >= 1, "
+                         f"got {array.shape}{hint}")
     largest = FLOAT32_MAX if float32_range else np.finfo(np.float64).max
     step = 1 << 16  # patches per check: bounded temporary memory
     for start in range(0, array.shape[0], step):
@@ -278,12 +293,11 @@ def _checked(array, where, float32_range=True):
         fits = (np.abs(chunk) <= largest).reshape(-1, FLOATS_PER_PATCH).all(axis=1)
         bad = start + int(np.flatnonzero(~fits)[0])
         if np.isfinite(array[bad]).all():
-            raise ValueError(f"{where}: control_points of patch {bad} exceed the float32 "
+            raise InputError(f"{where}: control_points of patch {bad} exceed the float32 "
                              f"range (|x| > {FLOAT32_MAX:.4g}), which both backends use")
-        raise ValueError(f"{where}: control_points of patch {bad} are not finite")
+        raise InputError(f"{where}: control_points of patch {bad} are not finite")
     return array
 
 
-__all__ = ["ControlPoints", "FLOATS_PER_PATCH", "flat_buffer", "gather", "gather_packets",
-           "source", "surface",
-           "transform_points", "validate"]
+__all__ = ["ControlPoints", "FLOATS_PER_PATCH", "check_extent", "flat_buffer", "gather",
+           "gather_packets", "source", "surface", "transform_points", "validate"]

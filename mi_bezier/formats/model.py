@@ -7,8 +7,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..core.errors import InputError
 
-class PatchFileError(ValueError):
+
+class PatchFileError(InputError):
     """A patch file that cannot be read; the message names the file and the line or patch."""
 
 

@@ -35,6 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..core.errors import InputError
+
 #: Unit roundoff of float32: rounding a vertex moves it by at most this times its length.
 FLOAT32_ROUNDING = 2.0 ** -24
 
@@ -81,22 +83,22 @@ class ScreenErrorBound:
     def __post_init__(self):
         M = np.array(self.camera_to_world, dtype=np.float64)
         if M.shape != (4, 4) or not np.all(np.isfinite(M)):
-            raise ValueError(f"camera_to_world must be a finite 4x4 matrix, got shape {M.shape}")
+            raise InputError(f"camera_to_world must be a finite 4x4 matrix, got shape {M.shape}")
         R = M[:3, :3]
         if not (np.allclose(M[3], [0, 0, 0, 1]) and np.allclose(R.T @ R, np.eye(3), atol=1e-6)):
-            raise ValueError("camera_to_world must be rigid (rotation and translation): "
+            raise InputError("camera_to_world must be rigid (rotation and translation): "
                              "give the scale of an orthographic camera as pixels per unit")
         if self.kind not in KINDS:
-            raise ValueError(f"kind must be one of {KINDS}, got {self.kind!r}")
+            raise InputError(f"kind must be one of {KINDS}, got {self.kind!r}")
         for name in ("scale", "width", "height", "pixels", "world_floor"):
             value = getattr(self, name)
             if not (value > 0 and math.isfinite(value)):
-                raise ValueError(f"{name} must be a positive number, got {value}")
+                raise InputError(f"{name} must be a positive number, got {value}")
         if not (self.near_clip >= 0 and self.far_clip > self.near_clip and self.margin >= 0):
-            raise ValueError("need 0 <= near_clip < far_clip and margin >= 0, got "
+            raise InputError("need 0 <= near_clip < far_clip and margin >= 0, got "
                              f"{self.near_clip}, {self.far_clip}, {self.margin}")
         if self.kind == "perspective" and not self.near_clip > 0:
-            raise ValueError("a perspective camera needs near_clip > 0")
+            raise InputError("a perspective camera needs near_clip > 0")
         object.__setattr__(self, "camera_to_world", M)
 
     @classmethod
@@ -218,9 +220,9 @@ def focal_length(fov, width, height, fov_axis="x") -> float:
     """Focal length in pixels of a pinhole camera, Mitsuba's way: ``fov`` degrees span the
     film's width (``"x"``), height (``"y"``), diagonal, smaller or larger side."""
     if fov_axis not in FOV_AXES:
-        raise ValueError(f"fov_axis must be one of {FOV_AXES}, got {fov_axis!r}")
+        raise InputError(f"fov_axis must be one of {FOV_AXES}, got {fov_axis!r}")
     if not 0.0 < fov < 180.0:
-        raise ValueError(f"fov must be in (0, 180) degrees, got {fov}")
+        raise InputError(f"fov must be in (0, 180) degrees, got {fov}")
     extent = {"x": width, "y": height, "diagonal": math.hypot(width, height),
               "smaller": min(width, height), "larger": max(width, height)}[fov_axis]
     return 0.5 * extent / math.tan(math.radians(fov) / 2.0)

@@ -61,9 +61,10 @@ import numpy as np
 from ..core import patch as patch_math
 from ..core import patches
 from ..core.edges import PatchEdges, SharedBreakpoints, edge_uv
-from ..core.subdivision import (MAX_DEPTH, UV_BITS, UV_SCALE, Leaves, aligned_empty,
-                                array_module, backend_array, frozen, measure_leaves,
-                                subdivide_leaves)
+from ..core.errors import InputError
+from ..core.subdivision import (MAX_DEPTH, MAX_LEVEL_NODES, UV_BITS, UV_SCALE, Leaves,
+                                aligned_empty, array_module, backend_array, frozen,
+                                leaf_error, measure_leaves, subdivide_leaves)
 
 #: Default ``max_error`` relative to the diagonal of the model's bounding box.
 DEFAULT_RELATIVE_ERROR = 1e-4
@@ -80,9 +81,13 @@ TOPOLOGY_WORKERS = max(1, min(4, os.cpu_count() or 1))
 #: Models with fewer patches are tessellated on the calling thread alone (threads would cost
 #: more than they save).
 THREADED_PATCHES = 2048
+#: Patches, spread over the model, whose error bounds give the first leaf estimate of
+#: :func:`tessellate`'s check of the tolerance (larger models are measured whole only when
+#: that estimate comes near the limit).
+ESTIMATE_SAMPLE = 4096
 
 
-@dataclass
+@dataclass(repr=False)
 class Tessellation:
     """A triangle mesh of patches.
 
@@ -126,6 +131,14 @@ class Tessellation:
     world_tolerance: float | None
     screen: object = None
 
+    def __repr__(self):
+        # The counts and tolerances, not the arrays (millions of numbers).
+        return (f"Tessellation[patches={self.patch_depth.shape[0]}, "
+                f"vertices={self.positions.shape[0]}, triangles={self.faces.shape[0]}, "
+                f"leaves={self.leaf_count}, max_error={self.max_error:.3g}, "
+                f"certified_error={self.certified_error:.3g}"
+                + (", screen bound" if self.screen is not None else "") + "]")
+
 
 def default_max_error(control_points) -> float:
     """The default tolerance: :data:`DEFAULT_RELATIVE_ERROR` times the bounding-box diagonal
@@ -161,7 +174,36 @@ def leaf_test(max_error: float | None, screen=None):
     return accept, True
 
 
-def tessellate(control_points, max_error: float | None = None, screen=None) -> Tessellation:
+def estimated_leaves(control_points, max_error: float, sample: int | None = None) -> float:
+    """About how many leaves the subdivision makes for the world tolerance ``max_error``,
+    from the patches' own error bounds, before any subdivision.
+
+    A sub-patch's bound (:func:`~mi_bezier.core.subdivision.leaf_error`) is made of second
+    differences of its control net, which a split divides by about four, as it divides the
+    area: a patch of bound ``e > max_error`` needs about ``e / max_error`` leaves (uniformly
+    curved patches, whose leaves come in powers of four, at least that many); a patch
+    within the tolerance is one leaf.
+
+    Args:
+        control_points: as for :func:`tessellate` (world space).
+        max_error: the tolerance (> 0).
+        sample: measure only this many patches, spread over the model, and scale up (a
+            model of few large patches among many small ones may then be misjudged).
+
+    Returns:
+        The estimate (at least the number of patches).
+    """
+    cp = patches.source(control_points)
+    if sample is not None and cp.count > sample:
+        index = np.linspace(0, cp.count - 1, sample).astype(np.int64)
+        P = cp.points(16 * index[:, None] + np.arange(16))
+        return float(np.maximum(1.0, _root_errors(P) / max_error).sum()) * cp.count / sample
+    return float(sum(np.maximum(1.0, _root_errors(chunk) / max_error).sum()
+                     for _, _, chunk in cp.chunks()))
+
+
+def tessellate(control_points, max_error: float | None = None, screen=None,
+               where: str | None = None) -> Tessellation:
     """Triangulate patches within ``max_error`` of the surface, without cracks.
 
     Args:
@@ -175,17 +217,25 @@ def tessellate(control_points, max_error: float | None = None, screen=None) -> T
             ``(u, v)``; default :func:`default_max_error` (none with ``screen``).
         screen: a :class:`~mi_bezier.mesh.screen.ScreenErrorBound`: bound the deviation in
             pixels on a camera's film instead (``max_error``, if given, still caps it).
+        where: what errors name (a shape, a file), or ``None``.
 
     Returns:
         The :class:`Tessellation`.
+
+    Raises:
+        InputError: for control points :func:`~mi_bezier.core.patches.source` refuses, a
+            ``max_error`` that is not a positive number, or one far too small for the model
+            (refused before subdividing, from :func:`estimated_leaves`).
     """
-    cp = patches.source(control_points)
+    cp = patches.source(control_points, where or "control_points")
     if max_error is None and screen is None:
         max_error = default_max_error(cp)
     if max_error is not None:
         max_error = float(max_error)
         if not (max_error > 0.0 and np.isfinite(max_error)):
-            raise ValueError(f"max_error must be a positive number, got {max_error}")
+            raise InputError(f"{where + ': ' if where else ''}max_error must be a positive "
+                             f"number, got {max_error}")
+        _check_leaf_estimate(cp, max_error, where)
     accept, with_bounds = leaf_test(max_error, screen)
     threaded = TOPOLOGY_WORKERS > 1 and cp.count >= THREADED_PATCHES
     with ThreadPoolExecutor(TOPOLOGY_WORKERS, thread_name_prefix="mi_bezier-mesh") \
@@ -256,6 +306,34 @@ def bound_holds(tessellation: Tessellation, control_points) -> bool:
     measured = measure_leaves(cp, leaves, with_bounds)
     error, lo, hi = measured if with_bounds else (measured, None, None)
     return bool(np.all(accept(error, lo, hi, leaves.depth) | (leaves.depth >= MAX_DEPTH)))
+
+
+def _check_leaf_estimate(cp, max_error, where):
+    """Refuse a tolerance whose :func:`estimated_leaves` below the patches exceed what the
+    subdivision builds (:data:`~mi_bezier.core.subdivision.MAX_LEVEL_NODES` sub-patches a
+    level) at once, rather than after building levels up to that limit."""
+    limit = MAX_LEVEL_NODES
+    estimate = estimated_leaves(cp, max_error, sample=ESTIMATE_SAMPLE) - cp.count
+    if cp.count > ESTIMATE_SAMPLE and estimate > limit / 4:
+        estimate = estimated_leaves(cp, max_error) - cp.count
+    if estimate > limit:
+        # The leaf count goes as 1 / max_error; a quarter of the limit leaves room for models
+        # that need a few times the estimate.
+        raise InputError(
+            f"{where + ': ' if where else ''}max_error {max_error:.3g} is far too small for "
+            f"these patches: about {estimate:.2g} sub-patches (estimated from their error "
+            f"bounds; at most {limit} a level are built); a tolerance of at least about "
+            f"{max_error * estimate / (limit / 4):.2g} fits")
+
+
+def _root_errors(control_points) -> np.ndarray:
+    """The :func:`~mi_bezier.core.subdivision.leaf_error` of whole patches: ``(n,)`` float64
+    of ``(n, 4, 4, 3)`` (or ``(n, 16, 3)``) float64 control points."""
+    backend = array_module()
+    n = control_points.shape[0]
+    P = patches.gather(backend.Array3f64, backend_array(backend.Float64, control_points),
+                       dr.arange(backend.UInt32, n))
+    return leaf_error(P).numpy()
 
 
 # ---- Runs of patches ----

@@ -14,6 +14,7 @@ import dataclasses
 import numpy as np
 import mitsuba as mi
 
+from ..core.errors import InputError
 from ..mesh.screen import ScreenErrorBound
 from .shape import is_bezier
 
@@ -41,7 +42,7 @@ def screen_error_bound(sensor, pixels: float, world_floor: float) -> ScreenError
     name = _plugin_name(sensor)
     perspective, orthographic = "x_fov" in params, name.startswith("Orthographic")
     if not (perspective or orthographic):
-        raise ValueError(f"a pixel tolerance needs a perspective, thinlens or orthographic "
+        raise InputError(f"a pixel tolerance needs a perspective, thinlens or orthographic "
                          f"sensor, not {name or type(sensor).__name__}")
     common = dict(near_clip=float(sensor.near_clip()), far_clip=float(sensor.far_clip()),
                   margin=margin)
@@ -84,7 +85,7 @@ def tessellate_for_sensor(scene, pixels: float, sensor=0, world_floor: float | N
         ``{shape id: (triangles before, triangles after)}``.
     """
     if not pixels > 0.0:
-        raise ValueError(f"pixels must be positive, got {pixels}")
+        raise InputError(f"pixels must be positive, got {pixels}")
     if isinstance(sensor, int):
         sensor = scene.sensors()[sensor]
     counts = {}

@@ -19,7 +19,8 @@ import mitsuba as mi
 from .. import _llvm
 from ..core import patch as patch_math
 from ..core import patches
-from ..formats import load_patches, reader_for
+from ..core.errors import InputError
+from ..formats import PatchFileError, load_patches, reader_for
 from ..formats.bpt import parse_bpt
 from ..exact import ExactIntersector
 from ..mesh import tessellation as _tessellation
@@ -65,8 +66,10 @@ class BezierShapeBase:
      * - control_points
        - |tensor|
        - From Python: an ``mi.TensorXf`` (or array) of shape ``(N, 4, 4, 3)``, ``P[i][j]`` with
-         ``u`` over ``i``. A float32 ``mi.TensorXf`` is kept as it is (its data shared, not
-         copied); other inputs, and the patches of files, are rounded to float32 once.
+         ``u`` over ``i``; that shape only (a flat buffer of ``48 N`` numbers or an
+         ``(N, 16, 3)`` array is refused: ``.reshape(-1, 4, 4, 3)`` it). A float32
+         ``mi.TensorXf`` is kept as it is (its data shared, not copied); other inputs, and the
+         patches of files, are rounded to float32 once.
      * - max_error
        - |float|
        - Largest distance, in world units (after ``to_world``), between the triangles and the
@@ -79,7 +82,7 @@ class BezierShapeBase:
          ``false`` the topology stays and the bound may no longer hold. (Default: true)
      * - to_world
        - |transform|
-       - Affine object-to-world transform. (Default: none)
+       - Affine, invertible object-to-world transform. (Default: none)
      * - flip_normals
        - |bool|
        - Negate the normals ``normalize(∂S/∂u × ∂S/∂v)``. (Default: false)
@@ -121,12 +124,12 @@ class BezierShapeBase:
         matrix = np.array(to_world.matrix, dtype=np.float64) if to_world is not None \
             else np.eye(4)
         if not np.isfinite(matrix).all():
-            raise ValueError(f"{self._where}: to_world is not finite")
+            raise InputError(f"{self._where}: to_world is not finite")
         if not np.allclose(matrix[3], [0, 0, 0, 1]):
-            raise ValueError(f"{self._where}: to_world must be affine (no projection)")
+            raise InputError(f"{self._where}: to_world must be affine (no projection)")
         max_error = props.get("max_error", None)
         if max_error is not None and not 0.0 < max_error < np.inf:
-            raise ValueError(f"{self._where}: max_error must be a positive finite number, "
+            raise InputError(f"{self._where}: max_error must be a positive finite number, "
                              f"got {max_error}")
         # The differentiable scene parameter, and the shape's only copy of the control
         # points: object space, float32, (N, 4, 4, 3).
@@ -138,10 +141,10 @@ class BezierShapeBase:
         bounds = self._checked_bounds(source)
         if max_error is None:
             max_error = default_max_error_of_bounds(*bounds)
-        mesh = build_apart(lambda: tessellate(source, max_error))
+        mesh = build_apart(lambda: tessellate(source, max_error, where=self._source_name))
         del source
         if mesh.faces.shape[0] == 0:
-            raise ValueError(f"{self._source_name}: the patches have no area (each is a point "
+            raise InputError(f"{self._source_name}: the patches have no area (each is a point "
                              "or a curve): nothing to render")
 
         mi.Mesh.__init__(self, props.id() or "bezier", mesh.positions.shape[0], mesh.faces.shape[0],
@@ -177,15 +180,17 @@ class BezierShapeBase:
     def _checked_bounds(self, source):
         """The world bounding box ``(lo, hi)`` of ``source``, after refusing control points
         that are not finite or beyond float32 there (a ``to_world`` that overflows), or all
-        one point, before anything is built."""
+        one point, and a singular ``to_world``, before anything is built."""
         lo, hi = source.bounds()
         if not (np.all(np.abs(lo) <= patches.FLOAT32_MAX)
                 and np.all(np.abs(hi) <= patches.FLOAT32_MAX)):
-            raise ValueError(f"{self._source_name}: to_world maps the control points beyond "
+            raise InputError(f"{self._source_name}: to_world maps the control points beyond "
                              "the float32 range or to values that are not finite")
-        if not np.any(hi > lo):
-            raise ValueError(f"{self._source_name}: all control points are one point "
-                             f"{tuple(float(x) for x in lo)}: nothing to render")
+        patches.check_extent(lo, hi, self._source_name)
+        rank = np.linalg.matrix_rank(self._to_world[:3, :3])
+        if rank < 3:
+            raise InputError(f"{self._source_name}: to_world is singular (a zero scale; rank "
+                             f"{rank} of 3), which would flatten the patches")
         return lo, hi
 
     def _check_properties(self, props):
@@ -196,16 +201,16 @@ class BezierShapeBase:
             expected = _OWN_PROPERTIES.get(key, _BASE_PROPERTIES.get(key, False))
             if expected is False:
                 known = ", ".join(sorted(_OWN_PROPERTIES) + sorted(_BASE_PROPERTIES))
-                raise ValueError(f"{self._where}: unknown parameter '{key}' (known: {known})")
+                raise InputError(f"{self._where}: unknown parameter '{key}' (known: {known})")
             if expected is float and isinstance(value, (int, float)) \
                     and not isinstance(value, bool):
                 continue
             if expected is not None and not isinstance(value, expected):
-                raise TypeError(f"{self._where}: parameter '{key}' must be a "
+                raise InputError(f"{self._where}: parameter '{key}' must be a "
                                 f"{expected.__name__}, got {type(value).__name__}")
         given = [k for k in _SOURCES if k in props]
         if len(given) != 1:
-            raise ValueError(f"{self._where}: give exactly one of 'filename', 'bpt' or "
+            raise InputError(f"{self._where}: give exactly one of 'filename', 'bpt' or "
                              f"'control_points' (got {', '.join(given) or 'none'})")
 
     def _read_patches(self, props):
@@ -219,8 +224,11 @@ class BezierShapeBase:
             self._source_name = f"{self._where}: {resolved}"
             options = {"time": props["time"]} if "time" in props else {}
             if options and reader_for(resolved) != "usd":
-                raise ValueError(f"{self._where}: parameter 'time' applies to USD files only")
-            model = load_patches(resolved, **options)
+                raise InputError(f"{self._where}: parameter 'time' applies to USD files only")
+            try:
+                model = load_patches(resolved, **options)
+            except PatchFileError as e:  # named by the file: name the shape too
+                raise type(e)(f"{self._where}: {e}") from None
             #: ``{name: (first patch, count)}`` of the file's named groups (OBJ ``g``/``o``,
             #: USD prim paths), where it names them.
             self.patch_groups = model.groups
@@ -228,17 +236,14 @@ class BezierShapeBase:
             return _tensor(patches.validate(model.control_points,
                                             f"{self._where}: {resolved}", copy=False))
         if "time" in props:
-            raise ValueError(f"{self._where}: parameter 'time' applies to USD files only")
+            raise InputError(f"{self._where}: parameter 'time' applies to USD files only")
         if "bpt" in props:
-            return _tensor(parse_bpt(props["bpt"], f"{self._where}, parameter 'bpt'"))
+            self._source_name = f"{self._where}, parameter 'bpt'"
+            return _tensor(parse_bpt(props["bpt"], self._source_name))
         value = props["control_points"]
         if isinstance(value, mi.TensorXf) and dr.type_v(value) == dr.VarType.Float32:
-            # Shared, not copied; checked by _view_parameter (a flat tensor of 48 N numbers
-            # is N patches).
-            shape = tuple(value.shape)
-            if len(shape) == 1 and shape[0] % patches.FLOATS_PER_PATCH == 0:
-                shape = (shape[0] // patches.FLOATS_PER_PATCH, 4, 4, 3)
-            return mi.TensorXf(value.array, shape=shape)
+            # Shared, not copied; its shape and values are checked by _view_parameter.
+            return mi.TensorXf(value.array, shape=tuple(value.shape))
         return _tensor(patches.validate(value, self._where, copy=False))
 
     # ---- Control points ----
@@ -400,7 +405,7 @@ class BezierShapeBase:
             screen = self.tessellation.screen
             max_error = self.tessellation.max_error if screen is None else None
         if max_error is not None and not max_error > 0.0:
-            raise ValueError(f"{self._where}: max_error must be positive, got {max_error}")
+            raise InputError(f"{self._where}: max_error must be positive, got {max_error}")
         source = self.patch_source()
         mesh = build_apart(lambda: tessellate(source, max_error, screen=screen))
         self._install(mesh)
@@ -431,7 +436,7 @@ class BezierShapeBase:
     def _update_vertices(self):
         value = self._control_points_param
         if dr.width(value) != int(np.prod(self._patch_shape)):
-            raise ValueError(f"{self._where}: control_points must keep the shape "
+            raise InputError(f"{self._where}: control_points must keep the shape "
                              f"{self._patch_shape}")
         dr.eval(value)  # once: every read below views the evaluated float32 values
         self._view_parameter()  # checked (finite), not copied

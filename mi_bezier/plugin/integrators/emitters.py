@@ -27,6 +27,7 @@ import numpy as np
 
 from ...core import patch as patch_math
 from ...core import patches
+from ...core.errors import InputError
 from .. import records
 
 #: Parameter cells per side of each patch in the sampling table.
@@ -73,7 +74,7 @@ class _Emitter:
         areas = cell_areas(shape.patch_source()).reshape(-1)
         total = float(areas.sum())
         if not total > 0.0:
-            raise ValueError(f"{shape.id() or 'bezier shape'}: an area emitter needs a "
+            raise InputError(f"{shape.id() or 'bezier shape'}: an area emitter needs a "
                              "surface of positive area")
         # Cells of zero estimated area keep a tiny weight: only cells without area may be
         # left out of the sampling (their points then come from BSDF sampling alone).

@@ -5,6 +5,7 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
+from ...core.errors import InputError
 from ..variants import variant_class
 from .geometry import ExactGeometry, base_render, mis_weight
 
@@ -39,7 +40,7 @@ class ExactPathIntegratorBase:
         self.rr_depth = props.get("rr_depth", 5)
         self.hide_emitters = props.get("hide_emitters", False)
         if self.max_depth < -1 or self.rr_depth <= 0:
-            raise ValueError("exact_path: max_depth must be >= -1 and rr_depth > 0")
+            raise InputError("exact_path: max_depth must be >= -1 and rr_depth > 0")
         # Mitsuba's convention: -1 means no limit.
         self.max_depth = 0xFFFFFFFF if self.max_depth == -1 else self.max_depth
 
