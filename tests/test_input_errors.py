@@ -102,6 +102,9 @@ def test04_leaf_estimate_against_the_subdivision(name, relative):
     estimate = estimated_leaves(P, max_error)
     leaves = tessellate(P, max_error).leaf_count
     assert estimate <= leaves <= 4 * estimate, (estimate, leaves)
+    # The bound the check uses to skip measuring small models: 1.5 diagonals a patch.
+    diagonal = np.linalg.norm(P.max(axis=(0, 1, 2)) - P.min(axis=(0, 1, 2)))
+    assert estimate - len(P) <= len(P) * 1.5 * diagonal / max_error
     assert estimated_leaves(P, max_error, sample=len(P) // 2) == pytest.approx(estimate,
                                                                                 rel=0.5)
 

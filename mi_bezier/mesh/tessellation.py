@@ -313,6 +313,13 @@ def _check_leaf_estimate(cp, max_error, where):
     subdivision builds (:data:`~mi_bezier.core.subdivision.MAX_LEVEL_NODES` sub-patches a
     level) at once, rather than after building levels up to that limit."""
     limit = MAX_LEVEL_NODES
+    if cp.count <= ESTIMATE_SAMPLE:
+        # A patch's bound is at most 1.5 diagonals of the model's box (its control points
+        # and the corners' bilinear patch lie in that box; the twist is at most two
+        # diagonals): nothing to measure when even that fits.
+        lo, hi = cp.bounds()
+        if cp.count * 1.5 * float(np.linalg.norm(hi - lo)) / max_error <= limit:
+            return
     estimate = estimated_leaves(cp, max_error, sample=ESTIMATE_SAMPLE) - cp.count
     if cp.count > ESTIMATE_SAMPLE and estimate > limit / 4:
         estimate = estimated_leaves(cp, max_error) - cp.count
