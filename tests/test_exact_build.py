@@ -20,8 +20,9 @@ from mi_bezier.core.subdivision import UV_SCALE
 from mi_bezier.exact import ExactIntersector, build, kernel, layout
 from mi_bezier.exact.build import build_tree
 from mi_bezier.exact.layout import EMPTY, LEAF_BIT, LEAF_MASK
+from mi_bezier.models import teapot_path
 
-TEAPOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "teapot.bpt"
+TEAPOT = teapot_path()  # the Newell teapot shipped in the package
 
 
 def teapot():
