@@ -33,6 +33,7 @@ from mi_bezier import load_bpt, models
 from mi_bezier.exact import ExactIntersector
 from mi_bezier.exact.build import build_tree
 from mi_bezier.mesh.tessellation import default_max_error, tessellate
+from mi_bezier.models import teapot_path
 from mi_bezier.plugin import native
 from mi_bezier.plugin.shape import plain_mesh
 
@@ -40,7 +41,7 @@ from bench_exact import light_above, spawned_rays
 from bench_intersect import incoherent_rays, primary_rays, timed
 
 ROOT = Path(__file__).resolve().parents[1]
-TEAPOT = ROOT.parent / "shared" / "data" / "teapot.bpt"
+TEAPOT = teapot_path()  # the Newell teapot shipped in the package
 
 
 def native_shape(cp):

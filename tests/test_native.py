@@ -35,6 +35,7 @@ from test_intersect import (camera_rays, compare, diagonal, elevate_to_cubic,  #
 
 from mi_bezier.exact import ExactIntersector  # noqa: E402
 from mi_bezier.exact.build import COARSE_FLATNESS, NEWTON_FLATNESS, build_tree  # noqa: E402
+from mi_bezier.models import teapot_path  # noqa: E402
 from mi_bezier.plugin import native  # noqa: E402
 from mi_bezier.plugin.shape import is_bezier  # noqa: E402
 
@@ -78,8 +79,8 @@ def teapot_shape(**extra):
 
 
 def reference_teapot():
-    from test_intersect import TEAPOT
-    return TEAPOT
+    """The shipped teapot's path as a string (Mitsuba's properties take no ``Path``)."""
+    return str(teapot_path())
 
 
 # ---- The build ----

@@ -547,9 +547,10 @@ def test14_bad_files(tmp_path):
 
 def test15_without_openusd(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "pxr", None)
-    with pytest.raises(ImportError, match='pip install "mi_bezier\\[usd\\]"'):
+    hint = r'pip install usd-core, or pip install "\.\[usd\]" in a clone'
+    with pytest.raises(ImportError, match=hint):
         load_usd(tmp_path / "any.usda")
-    with pytest.raises(ImportError, match='pip install "mi_bezier\\[usd\\]"'):
+    with pytest.raises(ImportError, match=hint):
         write_usd(tmp_path / "any.usda", dome()[None])
 
 

@@ -368,8 +368,8 @@ def trace_evaluated(B: Buffers, o, d, maxt, active, any_hit: bool = False, stats
                     reorder: bool = True):
     """:func:`trace`, replayed from a recording (:func:`drjit.freeze`; the results evaluated)
     where it can be: outside symbolic code (loops, conditionals, calls), on the main thread.
-    Tracing the traversal in Python costs about 18 ms a call whatever the number of rays (a
-    third of the time of 512² camera rays on the teapot); a replay skips it. Elsewhere (a
+    Tracing the traversal in Python costs the same whatever the number of rays, a large
+    share of a small query's time; a replay skips it. Elsewhere (a
     symbolic region, where nothing may be evaluated; another thread) this is :func:`trace`.
 
     Recordings are made per :attr:`Buffers.layout` (not per tree: trees of one layout share
@@ -434,7 +434,7 @@ def _no_rays(T, stats):
 #: Frozen traversals kept by :func:`trace_evaluated` (one per layout and kind of query; the
 #: least recently used is dropped), and recordings kept by each: Dr.Jit records again where
 #: it cannot prove a recording fits the inputs (rays mapped from numpy arrays of another
-#: alignment, measured; rays made by Dr.Jit replay at any width).
+#: alignment; rays made by Dr.Jit replay at any width).
 REPLAY_RECORDINGS = 16
 RECORDINGS_PER_KEY = 8
 _recorders = {}
@@ -445,8 +445,8 @@ def _recorder(layout, any_hit, with_stats):
     ``(arrays, o, d, maxt, active)`` returning ``(trace's result, counts)``.
 
     One frozen function per key, whose inputs are Dr.Jit arrays only: Dr.Jit 1.5's
-    :func:`drjit.freeze` can miss a change of the plain Python values among its inputs
-    (measured: a changed ``bool`` after a tuple of them replayed the other recording)."""
+    :func:`drjit.freeze` can miss a change of the plain Python values among its inputs (a
+    changed ``bool`` after a tuple of them replays the other recording)."""
     key = (layout, any_hit, with_stats)
     replay = _recorders.pop(key, None)
     if replay is None:

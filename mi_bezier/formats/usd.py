@@ -4,7 +4,7 @@ Every ``UsdGeomNurbsPatch`` of a stage (``.usd``, ``.usda``, ``.usdc``, ``.usdz`
 non-rational tensor-product B-spline of order 2 to 4 in each direction; it converts exactly,
 knot span by knot span, to bicubic Bezier patches (:func:`mi_bezier.core.basis.bspline_patches`).
 OpenUSD's Python bindings (``pxr``, PyPI package ``usd-core``) are an optional dependency:
-``pip install "mi_bezier[usd]"``.
+``pip install usd-core``, or ``pip install ".[usd]"`` in a clone.
 
 How the schema maps to :class:`~mi_bezier.formats.model.PatchModel`:
 
@@ -240,7 +240,7 @@ def _pxr():
         from pxr import Sdf, Tf, Usd, UsdGeom, UsdUtils, Vt
     except ImportError as e:
         raise ImportError("USD files need OpenUSD's Python bindings (the usd-core package): "
-                          'pip install "mi_bezier[usd]"') from e
+                          'pip install usd-core, or pip install ".[usd]" in a clone') from e
     return SimpleNamespace(Sdf=Sdf, Tf=Tf, Usd=Usd, UsdGeom=UsdGeom, UsdUtils=UsdUtils, Vt=Vt)
 
 

@@ -55,8 +55,9 @@ class BezierShapeBase:
          RenderMan ``.rib`` / ``.rib.gz`` (``Patch``, ``PatchMesh``, ``NuPatch`` with any
          ``Basis``), OBJ free-form ``.obj`` (``cstype`` bezier, bspline, cardinal, taylor,
          bmatrix) or USD ``.usd`` / ``.usda`` / ``.usdc`` / ``.usdz`` (``NurbsPatch`` prims;
-         needs ``mi_bezier[usd]``). Every surface is converted exactly to bicubic Bézier
-         patches. Relative paths are resolved like Mitsuba's other files.
+         needs OpenUSD's ``usd-core``, the ``usd`` extra). Every surface is converted
+         exactly to bicubic Bézier patches. Relative paths are resolved like Mitsuba's other
+         files.
      * - time
        - |float|
        - USD files only: the time code to read (Default: each attribute's earliest time
