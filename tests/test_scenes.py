@@ -40,7 +40,9 @@ def render_tiny(scene):
     seen = [np.array(mi.render(scene, seed=0, spp=1, integrator=mi.load_dict(
         {"type": kind, "aovs": "s:shape_index,d:depth"}))) for kind in ("aov", "exact_aov")]
     shape_mesh, shape_exact = seen[0][..., -2], seen[1][..., -2]
-    same = shape_mesh == shape_exact
+    # The film's filter blends neighbouring samples, and its accumulation order varies from
+    # run to run: the same shapes give the same index to a few ulps, not bit for bit.
+    same = np.isclose(shape_mesh, shape_exact, rtol=0, atol=1e-4)
     assert same.mean() > 0.97, f"mesh and exact surfaces differ in {1 - same.mean():.1%}"
     bezier = np.isin(shape_exact, [_shape_id(s) for s in bezier_shapes(scene)])
     assert bezier.mean() > 0.05, "no Bézier shape in view: the check lost its power"
