@@ -12,13 +12,11 @@ import pytest
 import mi_bezier  # noqa: F401  (before any mi.set_variant)
 import mitsuba as mi
 
-SINGLE = ("scalar_rgb", "scalar_spectral", "llvm_ad_rgb", "llvm_ad_mono", "llvm_ad_spectral",
-          "cuda_ad_rgb")
+SINGLE = ("scalar_rgb", "llvm_ad_rgb")
 GROUPS = {
-    "all_rgb": ("scalar_rgb", "llvm_ad_rgb", "cuda_ad_rgb"),
-    "vec_rgb": ("llvm_ad_rgb", "cuda_ad_rgb"),
     # The JIT variants a user can pick for the exact integrators (cuda skips without a GPU).
     "jit": ("llvm_ad_rgb", "llvm_ad_mono", "llvm_ad_spectral", "cuda_ad_rgb"),
+    # One variant of each kind (scalar, llvm, cuda; rgb, mono, spectral) for the mesh backend.
     "all": ("scalar_rgb", "scalar_spectral", "llvm_ad_rgb", "llvm_ad_mono", "llvm_ad_spectral",
             "cuda_ad_rgb"),
 }

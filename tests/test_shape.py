@@ -15,11 +15,7 @@ from mi_bezier.models import teapot_path
 QUAD = "1\n1 1\n-1 -1 0\n-1 1 0\n1 -1 0\n1 1 0\n"  # the square [-1, 1]^2, normal +z
 
 
-@pytest.mark.parametrize("variant", ["llvm_ad_rgb", "scalar_rgb", "llvm_ad_mono",
-                                     "llvm_ad_spectral"])
-def test01_registered_in_variants(variant):
-    from conftest import use_variant
-    use_variant(variant)
+def test01_registered_in_variants(variants_all):
     shape = mi.load_dict({"type": "bezier", "bpt": QUAD})
     assert isinstance(shape, mi.Mesh) and type(shape).__name__ == "BezierShape"
     assert shape.face_count() == 2 and shape.vertex_count() == 4
