@@ -313,10 +313,11 @@ def test10_parallel_loads_do_not_hang(tmp_path):
     """Loading ``scenes/formats.xml`` (USD, OBJ, RIB and .bpt shapes) hung in about one
     process of six: the loader's threads build shapes at once, the first ``import pxr`` ran
     in one of them, and OpenUSD's initialisers waited for the GIL while holding the loader
-    lock that a build thread holding the GIL needed. Thirty fresh processes, several at a
-    time, each bounded in time."""
+    lock that a build thread holding the GIL needed (8 to 10 of 30 loads hung). Thirty fresh
+    processes load it, and ten a scene of several USD, RIB and OBJ shapes, four at a time,
+    each bounded in time."""
     mixed, count = mixed_scene(tmp_path)
-    runs = [(ROOT / "scenes" / "formats.xml", 7), (mixed, count)] * 15
+    runs = [(ROOT / "scenes" / "formats.xml", 7)] * 30 + [(mixed, count)] * 10
 
     def load(run):
         scene, shapes = run
