@@ -32,16 +32,25 @@
      * - flip_normals
        - |bool|
        - Negate the normals normalize(dS/du x dS/dv). (Default: false)
+     * - leaf_area_bound, surface_area
+       - |tensor|, |float|
+       - With an area emitter only: L numbers, each leaf's bound of its area element in its
+         own parameters (mi_bezier.core.area.area_element_bound), and the surface area.
+         Positions are sampled uniformly in area: a leaf in proportion to its bound, a point
+         uniformly in it, kept with probability (area element / bound), else drawn again.
 
     Records: prim_index is the patch, uv its (u, v); p = S(u, v) and n the unit
     dS/du x dS/dv with the limit normal at poles, as mi_bezier.core.patch.normal.
 */
 
+#include <mitsuba/core/distr_1d.h>
 #include <mitsuba/core/plugin.h>
 #include <mitsuba/core/properties.h>
+#include <mitsuba/core/random.h>
 #include <mitsuba/render/interaction.h>
 #include <mitsuba/render/shape.h>
 #include <drjit/tensor.h>
+#include <drjit/while_loop.h>
 
 #include "bezier_leaf.h"
 
@@ -93,9 +102,9 @@ public:
     BezierNative(const Properties &props) : Base(props), m_constants(kernel_constants(props)) {
         m_flip_normals = props.get<bool>("flip_normals", false);
         m_degenerate_relative = (float) props.get<double>("kernel_degenerate_relative");
-        if (m_emitter || m_sensor)
-            Throw("bezier shape: area emitters and sensors on the exact shape are not "
-                  "implemented yet; use backend=\"mesh\" for this shape");
+        if (m_sensor)
+            Throw("bezier shape: sensors on the exact shape are not implemented yet; use "
+                  "backend=\"mesh\" for this shape");
         // No discontinuities are reported: projective integrators do not sample this shape.
         m_discontinuity_types = (uint32_t) DiscontinuityFlags::Empty;
 
@@ -133,6 +142,8 @@ public:
         // Exposed as (N, 4, 4, 3), however Python shaped it (the tensors are read flat).
         size_t shape[4] = { N, 4, 4, 3 };
         m_patch_tensor = TensorXf(patches.array(), 4, shape);
+        if (m_emitter)
+            prepare_sampling(props, cell, L);
         initialize();
     }
 
@@ -147,8 +158,74 @@ public:
     ScalarSize primitive_count() const override { return (ScalarSize) m_leaves.size(); }
 
     Float surface_area() const override {
-        Throw("bezier shape: surface_area() of the exact shape is not implemented yet; use "
-              "backend=\"mesh\"");
+        if (!m_emitter)
+            Throw("bezier shape: surface_area() of the exact shape is computed for shapes "
+                  "with an area emitter only; use backend=\"mesh\" for the area of others");
+        return Float((float) m_surface_area);
+    }
+
+    //! @}
+    // =============================================================
+
+    // =============================================================
+    //! @{ \name Sampling positions (area emitters)
+    // =============================================================
+
+    /// Uniform in area on the exact surface (see the class docstring): the first proposal
+    /// from `sample`, the next ones and the acceptance tests from a hash of it.
+    PositionSample3f sample_position(Float time, const Point2f &sample,
+                                     Mask active) const override {
+        MI_MASK_ARGUMENT(active);
+        UInt32 seed = dr::reinterpret_array<UInt32>(sample.x()) ^
+                      (dr::reinterpret_array<UInt32>(sample.y()) * 0x9E3779B9u);
+        auto [leaf, x] = m_leaf_distribution.sample_reuse(sample.x(), active);
+        Float y = sample.y();
+        UInt32 round = 0u;
+        Mask pending = active;
+        std::tie(pending, round, leaf, x, y) = dr::while_loop(
+            std::make_tuple(pending, round, leaf, x, y),
+            [](const Mask &pending, const UInt32 &, const UInt32 &, const Float &,
+               const Float &) { return pending; },
+            [this, seed](Mask &pending, UInt32 &round, UInt32 &leaf, Float &x, Float &y) {
+                auto [u, v, side] = leaf_point(leaf, x, y, pending);
+                Point3f P[16];
+                gather_patch(dr::gather<UInt32>(m_leaf_patch, leaf, pending), P, pending);
+                auto [S, S_u, S_v] = evaluate(P, u, v);
+                Float element = dr::norm(dr::cross(S_u, S_v)) * side * side;
+                Float xi = sample_tea_float32(seed, 4u * round, SAMPLE_ROUNDS);
+                Mask accepted = xi * dr::gather<Float>(m_leaf_bound, leaf, pending) < element;
+                round += 1u;
+                Mask again = pending & !accepted & (round < MAX_SAMPLE_ROUNDS);
+                // Drawn again: a leaf and a point from the hash.
+                auto [next, x2] = m_leaf_distribution.sample_reuse(
+                    sample_tea_float32(seed, 4u * round + 1u, SAMPLE_ROUNDS), again);
+                dr::masked(leaf, again) = next;
+                dr::masked(x, again) = x2;
+                dr::masked(y, again) = sample_tea_float32(seed, 4u * round + 2u, SAMPLE_ROUNDS);
+                pending = again;
+            },
+            "bezier_native_sample_position");
+
+        auto [u, v, side] = leaf_point(leaf, x, y, active);
+        UInt32 patch = dr::gather<UInt32>(m_leaf_patch, leaf, active);
+        Point3f P[16];
+        gather_patch(patch, P, active);
+        auto [S, S_u, S_v] = evaluate(P, u, v);
+        Vector3f n = limit_normal(P, u, v, S_u, S_v,
+                                  dr::gather<Float>(m_normal_scale, patch, active));
+        PositionSample3f ps = dr::zeros<PositionSample3f>();
+        ps.p = S;
+        ps.n = Normal3f(m_flip_normals ? -n : n);
+        ps.uv = Point2f(u, v);
+        ps.time = time;
+        ps.pdf = Float(m_inv_surface_area);
+        ps.delta = false;
+        return ps;
+    }
+
+    Float pdf_position(const PositionSample3f & /*ps*/, Mask active) const override {
+        MI_MASK_ARGUMENT(active);
+        return dr::select(active, Float(m_inv_surface_area), 0.f);
     }
 
     //! @}
@@ -212,9 +289,7 @@ public:
         UInt32 leaf = dr::select(active, pi.prim_index, 0u);
         UInt32 patch = dr::gather<UInt32>(m_leaf_patch, leaf, active);
         Point3f P[16];
-        for (int m = 0; m < 16; ++m)
-            for (int c = 0; c < 3; ++c)
-                P[m][c] = dr::gather<Float>(m_cp, patch * 48u + (uint32_t) (3 * m + c), active);
+        gather_patch(patch, P, active);
         Float scale = dr::gather<Float>(m_normal_scale, patch, active);
         Float u = dr::clip(pi.prim_uv.x(), 0.f, 1.f), v = dr::clip(pi.prim_uv.y(), 0.f, 1.f);
 
@@ -391,6 +466,47 @@ private:
         }
         return box;
     }
+
+    /// The control points of each lane's patch.
+    void gather_patch(const UInt32 &patch, Point3f *P, const Mask &active) const {
+        for (int m = 0; m < 16; ++m)
+            for (int c = 0; c < 3; ++c)
+                P[m][c] = dr::gather<Float>(m_cp, patch * 48u + (uint32_t) (3 * m + c), active);
+    }
+
+    /// The patch parameters of leaf-local (x, y) and the leaf's side.
+    std::tuple<Float, Float, Float> leaf_point(const UInt32 &leaf, const Float &x,
+                                               const Float &y, const Mask &active) const {
+        Float u0 = dr::gather<Float>(m_leaf_square, 3u * leaf, active),
+              v0 = dr::gather<Float>(m_leaf_square, 3u * leaf + 1u, active),
+              side = dr::gather<Float>(m_leaf_square, 3u * leaf + 2u, active);
+        return { dr::clip(dr::fmadd(x, side, u0), 0.f, 1.f),
+                 dr::clip(dr::fmadd(y, side, v0), 0.f, 1.f), side };
+    }
+
+    /// The area emitter's sampling table: the leaves' bounds and squares, the area.
+    void prepare_sampling(const Properties &props, const std::vector<float> &cell, size_t L) {
+        const TensorXf &bound = props.get_any<TensorXf>("leaf_area_bound");
+        std::vector<float> b = host_copy<float>(bound.array());
+        m_surface_area = props.get<double>("surface_area");
+        if (b.size() != L || !(m_surface_area > 0.0))
+            Throw("bezier_native: an area emitter needs %zu leaf bounds (got %zu) and a "
+                  "positive surface area (got %g)", L, b.size(), m_surface_area);
+        m_inv_surface_area = (float) (1.0 / m_surface_area);
+        std::vector<float> square(3 * L);
+        for (size_t k = 0; k < L; ++k)
+            for (int c = 0; c < 3; ++c)
+                square[3 * k + c] = cell[4 * k + c];
+        m_leaf_square = dr::load<FloatStorage>(square.data(), square.size());
+        m_leaf_bound = FloatStorage(bound.array());
+        m_leaf_distribution = DiscreteDistribution<Float>(b.data(), b.size());
+    }
+
+    /// Proposals of sample_position() before it keeps the last one (each is accepted with
+    /// probability of at least area / sum of bounds; far fewer are needed in practice).
+    static constexpr uint32_t MAX_SAMPLE_ROUNDS = 64;
+    /// Rounds of the TEA hash that draws sample_position()'s numbers.
+    static constexpr int SAMPLE_ROUNDS = 4;
 
     /// Packets with at most this many live lanes are answered lane by lane.
     static constexpr size_t SCALAR_LANES = 2;
@@ -588,6 +704,12 @@ private:
     std::vector<float> m_leaf_obbs;
     ScalarBoundingBox3f m_bbox;
     FloatStorage m_cp, m_normal_scale;
+    /// With an area emitter: each leaf's (u0, v0, side), bound of its area element, the
+    /// distribution over the bounds, and the surface area.
+    FloatStorage m_leaf_square, m_leaf_bound;
+    DiscreteDistribution<Float> m_leaf_distribution;
+    double m_surface_area = 0.0;
+    float m_inv_surface_area = 0.f;
     UInt32Storage m_leaf_patch;
     TensorXf m_patch_tensor;
     bool m_flip_normals;

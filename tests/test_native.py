@@ -428,7 +428,10 @@ def test11_fallback_after_a_failed_build(monkeypatch, tmp_path, fresh_state):
 def test12_refusals():
     """What the exact shape cannot do yet is refused naming backend="mesh"."""
     with pytest.raises(RuntimeError, match='backend="mesh"'):
-        mi.load_dict(teapot_shape(emitter={"type": "area"}))
+        mi.load_dict(teapot_shape(sensor={"type": "irradiancemeter",
+                                          "film": {"type": "hdrfilm", "rfilter": {"type": "box"}}}))
+    with pytest.raises(RuntimeError, match='backend="mesh"'):
+        mi.load_dict(teapot_shape()).surface_area()   # computed for emitters only
     scene = mi.load_dict({"type": "scene", "t": teapot_shape()})
     params = mi.traverse(scene)
     key = "t.control_points"
@@ -466,7 +469,8 @@ def test13_bad_input_and_degenerate_rays():
                                      "llvm_ad_spectral_polarized"])
 def test14_other_variants(variant):
     """The other compiled variants: Mitsuba's `path`, `direct` and `volpath` render the native
-    shape, and its hits agree with the mesh backend's to within the mesh's max_error."""
+    shape, an emissive one lights a floor as its mesh does, and its hits agree with the mesh
+    backend's to within the mesh's max_error."""
     from conftest import use_variant
     use_variant(variant)
     if variant not in native.load().variants:
@@ -475,6 +479,9 @@ def test14_other_variants(variant):
         image = np.array(mi.render(_scene("exact", 2, 8), spp=2,
                                    integrator=mi.load_dict({"type": integrator})))
         assert np.isfinite(image).all() and image.mean() > 0
+    # An exact emitter lights a floor as its mesh does (sample_position in this variant).
+    lit = [lit_floor(teapot_light(backend), 16, res=8) for backend in ("exact", "mesh")]
+    assert abs(lit[0].mean() / lit[1].mean() - 1) < 0.1
     ray = mi.Ray3f(mi.Point3f(0.2, -8, 1.5), mi.Vector3f(0, 1, 0))
     # The scenes outlive the (lazily evaluated) queries.
     scenes = [mi.load_dict({"type": "scene", "s": teapot_shape(backend=b)})
@@ -498,3 +505,169 @@ def test15_quiet_load(capfd, count):
     assert not is_bezier(scene.shapes()[0])          # the native shape
     assert "nanobind" not in capfd.readouterr().err
     assert tuple(mi.traverse(scene)["s.control_points"].shape) == (count, 4, 4, 3)
+
+
+# ---- Area emitters on the exact shape ----
+
+def extruded_curve(xs, ys, height=2.0):
+    """The patch ``S(u, v) = (x(u), y(u), height v)`` of the cubic ``(x(u), y(u))`` with control
+    points ``xs``, ``ys`` (float32-representable), its normal ``(y'(u), -x'(u), 0) height``."""
+    P = np.zeros((1, 4, 4, 3))
+    for i in range(4):
+        for j in range(4):
+            P[0, i, j] = (xs[i], ys[i], height * j / 3.0)
+    return P.astype(np.float32).astype(np.float64)
+
+
+def arc_length_cdf(P, u):
+    """``(length from 0 to u) / (whole length)`` of the patch's ``v = 0`` curve, and its
+    length: float64 Gauss-Legendre (48 nodes on each of 64 intervals), not mi_bezier's."""
+    x, w = np.polynomial.legendre.leggauss(48)
+    edges = np.linspace(0.0, 1.0, 65)
+    a, b = edges[:-1, None], edges[1:, None]
+    t = (0.5 * (b - a) * (x + 1) + a).ravel()
+    _, S_u, _ = reference.evaluate(np.repeat(P, t.size, axis=0), t, np.zeros_like(t))
+    speed = (np.linalg.norm(S_u, axis=1).reshape(64, 48) * 0.5 * (b - a)) @ w
+    cumulative = np.concatenate([[0.0], np.cumsum(speed)])
+    return np.interp(u, edges, cumulative) / cumulative[-1], cumulative[-1]
+
+
+# Control points bunched at the start: the curve's speed varies about tenfold along u.
+BUNCHED = (np.array([0.0, 0.05, 0.1, 3.0]), np.array([0.0, 0.4, -0.3, 0.5]))
+
+
+@needs_core
+def test16_emitter_surface_area():
+    """The exact shape's area against analytic values: a planar square with an uneven net
+    (4), and an extruded cubic (height times the curve's length)."""
+    square = np.zeros((1, 4, 4, 3))
+    for i in range(4):
+        for j in range(4):
+            square[0, i, j] = (-1 + 2 * (i / 3) ** 1.5, -1 + 2 * j / 3, 0.0)
+    square = square.astype(np.float32).astype(np.float64)
+    curve = extruded_curve(*BUNCHED)
+    length = arc_length_cdf(curve, np.array([1.0]))[1]
+    for P, area in ((square, 4.0), (curve, 2.0 * length), (teapot(), None)):
+        emitter = {"type": "area", "radiance": 1.0}
+        shape = native.create(build_tree(P), P, emitter=mi.load_dict(emitter))
+        exact = float(np.ravel(shape.surface_area())[0])
+        if area is None:   # the teapot: above its certified triangles' area, within 0.1 %
+            mesh = mi.load_dict({"type": "bezier", "filename": reference_teapot()})
+            area = float(np.ravel(mesh.surface_area())[0])
+            assert area < exact < area * 1.001
+        else:
+            assert exact == pytest.approx(area, rel=2e-6)
+
+
+@needs_core
+@pytest.mark.parametrize("flip", [False, True])
+def test17_emitter_samples_are_uniform_in_area(flip):
+    """sample_position on the extruded bunched curve: points on the surface with its normal,
+    pdf 1 / area, and uniform in area (Kolmogorov-Smirnov against the arc-length CDF in u and
+    the uniform CDF in v; sampling uniformly in u instead is 0.2 away)."""
+    P = extruded_curve(*BUNCHED)
+    shape = native.create(build_tree(P), P, emitter=mi.load_dict({"type": "area"}),
+                          flip_normals=flip)
+    n = 1 << 16
+    sample = np.random.default_rng(5).random((2, n)).astype(np.float32)
+    ps = shape.sample_position(0.0, mi.Point2f(sample))
+    p, normal, uv = (np.array(x, dtype=np.float64).T for x in (ps.p, ps.n, ps.uv))
+    S, S_u, S_v = reference.evaluate(np.repeat(P, n, axis=0), uv[:, 0], uv[:, 1])
+    assert np.abs(p - S).max() < 1e-5 * diagonal(P)
+    N = np.cross(S_u, S_v) * (-1 if flip else 1)
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    assert np.abs(normal - N).max() < 1e-4
+    cdf_u, length = arc_length_cdf(P, uv[:, 0])
+    assert np.allclose(np.array(ps.pdf), 1.0 / (2.0 * length), rtol=2e-6)
+    bound = 1.63 / np.sqrt(n)      # the 1 % level of the Kolmogorov distribution
+    for values in (cdf_u, uv[:, 1]):
+        ks = np.abs(np.sort(values) - (np.arange(n) + 0.5) / n).max()
+        assert ks < bound, ks
+    assert np.abs(np.sort(arc_length_cdf(P, sample[0])[0]) - (np.arange(n) + 0.5) / n).max() > 0.1
+
+
+def lit_floor(emitter_shape, spp, integrator="direct", res=24):
+    """A diffuse floor under ``emitter_shape`` (emitting downwards, at height 1), seen from
+    above at an angle."""
+    scene = mi.load_dict({
+        "type": "scene",
+        "integrator": {"type": integrator},
+        "sensor": {"type": "perspective", "fov": 50,
+                   "to_world": mi.ScalarTransform4f().look_at(origin=[0, -3.5, 3],
+                                                              target=[0, 0, 0], up=[0, 0, 1]),
+                   "film": {"type": "hdrfilm", "width": res, "height": res,
+                            "rfilter": {"type": "box"}},
+                   "sampler": {"type": "independent", "sample_count": spp}},
+        "floor": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale(4),
+                  "bsdf": {"type": "diffuse"}},
+        "light": emitter_shape})
+    return np.array(mi.render(scene, seed=1), dtype=np.float64)
+
+
+def square_light():
+    """The square [-0.5, 0.5]^2 at z = 1 as a bicubic patch (normal +z, flipped down)."""
+    P = np.zeros((1, 4, 4, 3))
+    for i in range(4):
+        for j in range(4):
+            P[0, i, j] = (-0.5 + (i / 3) ** 1.5, -0.5 + j / 3, 1.0)  # uneven in u
+    return P
+
+
+def compare_blocks(image, truth, mean_tolerance, block_tolerance, blocks=4):
+    """The images' means within ``mean_tolerance``, and their means over ``blocks`` x
+    ``blocks`` tiles within ``block_tolerance`` (relative)."""
+    h, w = truth.shape[:2]
+    k = blocks
+
+    def tiles(x):
+        return x[:h // k * k, :w // k * k].reshape(k, h // k, k, w // k, -1).mean((1, 3))
+    assert abs(image.mean() / truth.mean() - 1) < mean_tolerance
+    assert np.abs(tiles(image) / tiles(truth) - 1).max() < block_tolerance
+
+
+@needs_core
+@pytest.mark.parametrize("integrator", ["direct", "path"])
+def test18_emitter_lights_like_mitsubas_rectangle(integrator):
+    """An emissive exact square (uneven parameterisation) lights a floor as Mitsuba's own
+    rectangle emitter does (emitter sampling and BSDF-sampled hits, MIS)."""
+    P = square_light()
+    ours = native.create(build_tree(P), P, flip_normals=True,
+                         emitter=mi.load_dict({"type": "area", "radiance": 5.0}))
+    truth = {"type": "rectangle", "flip_normals": True,
+             "emitter": {"type": "area", "radiance": 5.0},
+             "to_world": mi.ScalarTransform4f().translate([0, 0, 1]).scale(0.5)}
+    image, reference_image = lit_floor(ours, 64, integrator), lit_floor(truth, 64, integrator)
+    compare_blocks(image, reference_image, 0.02, 0.06)
+
+
+def teapot_light(backend):
+    """An emissive teapot, a quarter of its size, hovering at height 1."""
+    return {"type": "bezier", "filename": reference_teapot(), "backend": backend,
+            "flip_normals": True,   # its normals point inward
+            "to_world": mi.ScalarTransform4f().translate([0, 0, 1]).scale(0.25),
+            "emitter": {"type": "area", "radiance": 3.0}}
+
+
+@needs_core
+def test19_curved_emitter_against_its_mesh(variant_scalar_rgb):
+    """An emissive teapot (poles, folds) lights a floor as its certified triangles do, in the
+    scalar variant too; its own image agrees with Mitsuba's rendering of the mesh backend."""
+    image = lit_floor(teapot_light("exact"), 64, res=16)
+    truth = lit_floor(teapot_light("mesh"), 64, res=16)
+    compare_blocks(image, truth, 0.03, 0.2, blocks=2)
+
+
+@needs_core
+def test20_emitter_nested_in_xml():
+    """An ``<emitter>`` nested in an exact ``bezier`` shape in scene XML (Mitsuba names it by
+    position, not "emitter") gets the shape's sampling table."""
+    scene = mi.load_string(f"""<scene version="3.0.0">
+        <shape type="bezier">
+            <string name="filename" value="{reference_teapot()}"/>
+            <string name="backend" value="exact"/>
+            <emitter type="area"><rgb name="radiance" value="2"/></emitter>
+        </shape>
+    </scene>""")
+    (shape,) = scene.shapes()
+    assert not is_bezier(shape) and shape.emitter() is not None
+    assert float(np.ravel(shape.surface_area())[0]) > 52.8

@@ -29,6 +29,7 @@ import numpy as np
 
 import mitsuba as mi
 
+from ..core import area as surface_area
 from ..core import patch as patch_math
 from ..core import patches
 from ..core.jit import run_apart
@@ -201,7 +202,7 @@ def exact_shape(props, mesh_class, reader):
 
     Raises:
         ValueError: what the mesh backend refuses, and what the exact shape cannot do yet
-            (an area emitter or a sensor on it), naming ``backend="mesh"``.
+            (a sensor on it), naming ``backend="mesh"``.
     """
     reason = fallback_reason(mi.variant())
     if reason:
@@ -210,11 +211,9 @@ def exact_shape(props, mesh_class, reader):
     from .shape import world_matrix  # noqa: PLC0415  (shape imports this module)
     reader._check_properties(props)
     for key in props.keys():
-        value = props[key]
-        if isinstance(value, (mi.Emitter, mi.Sensor)):
-            raise ValueError(f"{reader._where}: an {type(value).__name__.lower()} on a "
-                             "backend='exact' shape is not implemented yet; use "
-                             "backend=\"mesh\" for this shape")
+        if isinstance(props[key], mi.Sensor):
+            raise ValueError(f"{reader._where}: a sensor on a backend='exact' shape is not "
+                             "implemented yet; use backend=\"mesh\" for this shape")
     matrix = world_matrix(props, reader._where)
     tensor = reader._read_patches(props)
     source = patches.source(dr.detach(tensor), reader._where, to_world=matrix)
@@ -244,6 +243,8 @@ def create(tree, world, id: str = "", **props):
     # Through load_dict, which stores the tensors as they are (setting them one by one on an
     # mi.Properties tries, and reports, conversions to other property types first).
     spec = {"type": PLUGIN_NAME, **native_properties(tree, world), **props}
+    if any(isinstance(value, mi.Emitter) for value in props.values()):
+        spec.update(emitter_properties(tree))
     if id:
         spec["id"] = id
     return mi.load_dict(spec)
@@ -295,6 +296,31 @@ def native_properties(tree, world) -> dict:
     }
 
 
-__all__ = ["NativeCore", "create", "exact_shape", "fallback_reason", "library_path", "load",
-           "native_properties", "record_path", "register", "unavailable_reason",
-           "warn_fallback"]
+def emitter_properties(tree) -> dict:
+    """What the native shape samples an area emitter with: each leaf's bound of its area
+    element (:func:`~mi_bezier.core.area.area_element_bound`, in the leaf's own parameters,
+    rounded up to float32) and the surface area (:func:`~mi_bezier.core.area.areas`, summed
+    in float64 over the leaves, which tile every patch).
+
+    Raises:
+        ValueError: the patches have no area to emit from.
+    """
+    leaves = tree.leaves
+    world = tree.patch_cp.reshape(-1, 4, 4, 3)
+    side = np.ldexp(1.0, -leaves.depth.astype(np.int64))
+    nets = surface_area.sub_nets(world, leaves.patch_index,
+                                 leaves.uv_min[:, 0] / exact_build.UV_SCALE,
+                                 leaves.uv_min[:, 1] / exact_build.UV_SCALE, side)
+    bound = surface_area.area_element_bound(nets).astype(np.float32)
+    bound = np.nextafter(bound, np.float32(np.inf), where=bound > 0, out=bound)
+    total = float(np.sum(surface_area.areas(nets)))
+    if not total > 0.0 or not np.any(bound > 0):
+        raise ValueError("an area emitter on a bezier shape needs a surface with area; "
+                         "these patches have none")
+    return {"leaf_area_bound": mi.TensorXf(bound, shape=(1, bound.size)),
+            "surface_area": total}
+
+
+__all__ = ["NativeCore", "create", "emitter_properties", "exact_shape", "fallback_reason",
+           "library_path", "load", "native_properties", "record_path", "register",
+           "unavailable_reason", "warn_fallback"]

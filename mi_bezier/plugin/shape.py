@@ -93,8 +93,9 @@ class BezierShapeBase:
        - |string|
        - ``mesh``: this shape (the certified triangles); ``exact``: the native exact shape
          (:mod:`~mi_bezier.plugin.native`: Mitsuba's own integrators intersect the patches
-         exactly; no area emitter, no ``control_points`` updates yet), or this shape with one
-         warning where the native core is unavailable. (Default: ``mesh``)
+         exactly and sample an area emitter on them; no ``control_points`` updates yet), or
+         this shape with one warning where the native core is unavailable.
+         (Default: ``mesh``)
 
     The shape keeps its control points once, as that float32 tensor (192 bytes a patch), and
     both backends work on this float32 surface: the tessellation reads it in float64 chunks
