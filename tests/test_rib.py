@@ -1007,3 +1007,33 @@ def test43_transforms_of_huge_and_tiny_numbers():
     # A transform that overflows is refused where it is made.
     with pytest.raises(RibError, match=r"^test\.rib:2: Scale: the current transform overflows"):
         parse("Scale 1e200 1 1", "Scale 1e200 1 1", SQUARE)
+
+
+def test44_gzip_bombs_are_refused_before_they_expand(tmp_path, monkeypatch):
+    """A gzip file may expand to at most MAX_GZIP_BYTES; the refusal names the file and the
+    constant, and comes before the output grows past it (members concatenated count too)."""
+    from mi_bezier.formats import rib
+    monkeypatch.setattr(rib, "MAX_GZIP_BYTES", 1 << 20)
+    text = ("WorldBegin\n" + bicubic(grid(4, 4)) + "\nWorldEnd\n").encode()
+    padded = text + b" " * ((1 << 20) - len(text))          # exactly at the cap: read
+    path = tmp_path / "at_cap.rib.gz"
+    path.write_bytes(gzip.compress(padded))
+    assert load_rib(path).patch_count == 1
+    member = gzip.compress(b" " * (1 << 19))                # 1 KB that expands to 512 KB
+    for name, data in (("one.rib.gz", gzip.compress(padded + b" ")),
+                       ("members.rib.gz", gzip.compress(text) + member * 3)):
+        bomb = tmp_path / name
+        bomb.write_bytes(data)
+        with pytest.raises(RibError, match=f"^{bomb}: expands to more than 1,048,576 bytes.*"
+                                           "MAX_GZIP_BYTES"):
+            load_rib(bomb)
+    # Two members read as one file, as gzip does; a cut one and trailing bytes are refused.
+    two = tmp_path / "two.rib.gz"
+    two.write_bytes(gzip.compress(text[:40]) + gzip.compress(text[40:]))
+    assert load_rib(two).patch_count == 1
+    for name, data in (("cut.rib.gz", gzip.compress(text)[:-12]),
+                       ("tail.rib.gz", gzip.compress(text) + b"junk")):
+        broken = tmp_path / name
+        broken.write_bytes(data)
+        with pytest.raises(RibError, match=f"^{broken}: not a valid gzip file"):
+            load_rib(broken)

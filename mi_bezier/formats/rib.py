@@ -103,6 +103,10 @@ MAX_PATCHES = 4_000_000
 #: The deepest nesting of instances inside recorded objects and archives.
 MAX_NESTING = 64
 
+#: The most bytes a gzip-compressed file may expand to (a few bytes can expand to gigabytes):
+#: twice the text of a million-patch RIB. Raise it for the process by assigning this constant.
+MAX_GZIP_BYTES = 1 << 30
+
 _RAISE_LIMIT = ("; raise it with load_rib(..., max_patches=N) or "
                 "mi_bezier.formats.rib.MAX_PATCHES")
 
@@ -127,12 +131,38 @@ def load_rib(filename, max_patches: int | None = None) -> PatchModel:
     filename = os.fspath(filename)
     data = read_file(filename, RibError, binary=True)
     if data[:2] == b"\x1f\x8b":
-        try:
-            data = gzip.decompress(data)
-        except (OSError, EOFError, zlib.error) as e:
-            raise RibError(f"{filename}: not a valid gzip file ({e})") from None
+        data = _gunzip(data, filename)
     # Latin-1 maps every byte to one character, so the binary check sees the bytes themselves.
     return parse_rib(data.decode("latin-1"), filename, max_patches)
+
+
+def _gunzip(data: bytes, filename: str) -> bytes:
+    """The decompressed bytes of a gzip file (one or more members), refused past
+    :data:`MAX_GZIP_BYTES` before more memory than that is taken."""
+    out, size = [], 0
+    try:
+        while True:
+            stream = zlib.decompressobj(wbits=16 + zlib.MAX_WBITS)
+            pending = data
+            while not stream.eof:
+                chunk = stream.decompress(pending, MAX_GZIP_BYTES + 1 - size)
+                size += len(chunk)
+                out.append(chunk)
+                if size > MAX_GZIP_BYTES:
+                    raise RibError(f"{filename}: expands to more than {MAX_GZIP_BYTES:,} bytes "
+                                   "(a gzip bomb?); raise mi_bezier.formats.rib.MAX_GZIP_BYTES "
+                                   "to read it")
+                pending = stream.unconsumed_tail
+                if not (chunk or pending or stream.eof):
+                    raise RibError(f"{filename}: not a valid gzip file (it ends early)")
+            data = stream.unused_data
+            if data[:2] != b"\x1f\x8b":
+                break        # the last member
+    except zlib.error as e:
+        raise RibError(f"{filename}: not a valid gzip file ({e})") from None
+    if data.strip(b"\0"):
+        raise RibError(f"{filename}: not a valid gzip file (bytes after its last member)")
+    return b"".join(out)
 
 
 def parse_rib(text: str, filename: str = "<string>",
