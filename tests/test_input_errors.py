@@ -162,3 +162,25 @@ def test07_one_exception_type_for_input():
         tessellate(saddle(), 0.0)
     with pytest.raises(InputError, match="all control points are one point"):
         patches.check_extent(np.ones(3), np.ones(3))
+
+
+def test08_reader_options_from_scene_xml(variant_llvm_ad_rgb, tmp_path):
+    """``max_patches`` (RIB) and ``time`` (USD) are taken from the scene, on the files they
+    apply to only."""
+    from mi_bezier.formats import write_patches
+    rib = tmp_path / "six.rib"
+    write_patches(rib, models.grid_of(models.torus(), 1)[:6])
+
+    def load(extra, filename=rib):
+        return mi.load_string(f"""<scene version="3.0.0"><shape type="bezier" id="s">
+            <string name="filename" value="{filename}"/>{extra}</shape></scene>""")
+    assert load('<integer name="max_patches" value="6"/>').shapes()[0].patch_count == 6
+    with pytest.raises(RuntimeError, match=r"bezier shape 's': .*six\.rib:\d+: "
+                                           r".*more than 5 patches .*max_patches parameter"):
+        load('<integer name="max_patches" value="5"/>')
+    with pytest.raises(RuntimeError, match="'max_patches' must be positive, got 0"):
+        load('<integer name="max_patches" value="0"/>')
+    for extra, fmt in (('<integer name="max_patches" value="9"/>', "RIB"),
+                       ('<float name="time" value="1"/>', "USD")):
+        with pytest.raises(RuntimeError, match=f"applies to {fmt} files only"):
+            load(extra, models.teapot_path())

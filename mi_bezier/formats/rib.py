@@ -107,8 +107,8 @@ MAX_NESTING = 64
 #: twice the text of a million-patch RIB. Raise it for the process by assigning this constant.
 MAX_GZIP_BYTES = 1 << 30
 
-_RAISE_LIMIT = ("; raise it with load_rib(..., max_patches=N) or "
-                "mi_bezier.formats.rib.MAX_PATCHES")
+_RAISE_LIMIT = ("; raise it with the bezier shape's max_patches parameter, "
+                "load_patches(..., max_patches=N) or mi_bezier.formats.rib.MAX_PATCHES")
 
 
 def load_rib(filename, max_patches: int | None = None) -> PatchModel:

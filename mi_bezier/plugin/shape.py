@@ -30,7 +30,9 @@ from .variants import is_instance, variant_class
 
 #: Properties the plugin reads itself; Mitsuba's ``Mesh`` base reads the rest of the shape's.
 _OWN_PROPERTIES = {"filename": str, "bpt": str, "control_points": None, "max_error": float,
-                   "time": float, "retessellate": bool, "backend": str}
+                   "time": float, "max_patches": int, "retessellate": bool, "backend": str}
+#: Reader options the plugin passes on, and the reader (format) each applies to.
+_READER_OPTIONS = {"time": ("usd", "USD"), "max_patches": ("rib", "RIB")}
 #: Values of the ``backend`` parameter (:func:`register`).
 BACKENDS = ("mesh", "exact")
 #: The face attribute holding each triangle's patch index (as a float).
@@ -62,6 +64,10 @@ class BezierShapeBase:
        - |float|
        - USD files only: the time code to read (Default: each attribute's earliest time
          sample, or its default value).
+     * - max_patches
+       - |int|
+       - RIB files only: the most patches (instances included) the file may make before it
+         is refused (Default: ``mi_bezier.formats.rib.MAX_PATCHES``, 4,000,000).
      * - bpt
        - |string|
        - The same text inline, for small scenes without a side file, e.g.
@@ -226,9 +232,15 @@ class BezierShapeBase:
             name = props["filename"]
             resolved = str(mi.file_resolver().resolve(name))
             self._source_name = f"{self._where}: {resolved}"
-            options = {"time": props["time"]} if "time" in props else {}
-            if options and reader_for(resolved) != "usd":
-                raise InputError(f"{self._where}: parameter 'time' applies to USD files only")
+            options = {key: props[key] for key in _READER_OPTIONS if key in props}
+            if options.get("max_patches", 1) < 1:
+                raise InputError(f"{self._where}: parameter 'max_patches' must be positive, "
+                                 f"got {options['max_patches']}")
+            for key in options:
+                reader, name = _READER_OPTIONS[key]
+                if reader_for(resolved) != reader:
+                    raise InputError(f"{self._where}: parameter '{key}' applies to {name} "
+                                     "files only")
             try:
                 model = load_patches(resolved, **options)
             except PatchFileError as e:  # named by the file: name the shape too
@@ -239,8 +251,10 @@ class BezierShapeBase:
             # The reader's float64 array is checked, rounded to float32 and dropped.
             return _tensor(patches.validate(model.control_points,
                                             f"{self._where}: {resolved}", copy=False))
-        if "time" in props:
-            raise InputError(f"{self._where}: parameter 'time' applies to USD files only")
+        for key, (_, name) in _READER_OPTIONS.items():
+            if key in props:
+                raise InputError(f"{self._where}: parameter '{key}' applies to {name} files "
+                                 "only")
         if "bpt" in props:
             self._source_name = f"{self._where}, parameter 'bpt'"
             return _tensor(parse_bpt(props["bpt"], self._source_name))
