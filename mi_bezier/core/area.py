@@ -22,6 +22,8 @@ from math import comb
 
 import numpy as np
 
+from . import patch as patch_math
+
 #: Gauss-Legendre nodes per parameter of :func:`areas` (exact for polynomials of degree 11;
 #: the area element of a regular sub-patch is smooth).
 GAUSS_NODES = 8
@@ -97,22 +99,18 @@ def area_element_bound(Q) -> np.ndarray:
     return out * (1.0 + BOUND_ROUNDING)
 
 
-def _bernstein(t, degree):
-    return np.stack([comb(degree, i) * t ** i * (1.0 - t) ** (degree - i)
-                     for i in range(degree + 1)], axis=-1)
-
-
 def areas(Q, nodes: int = GAUSS_NODES) -> np.ndarray:
     """Surface area of each sub-patch ``Q`` (``(L, 4, 4, 3)``), by a ``nodes × nodes``
     Gauss-Legendre rule on ``|∂Q/∂x × ∂Q/∂y|``."""
     x, w = np.polynomial.legendre.leggauss(nodes)
     x, w = 0.5 * (x + 1.0), 0.5 * w
-    B2, B3 = _bernstein(x, 2), _bernstein(x, 3)
+    B = np.stack(patch_math.bernstein(x), axis=1)               # (nodes, 4)
+    dB = np.stack(patch_math.bernstein_derivative(x), axis=1)
     out = np.empty(len(Q))
     for k in range(0, len(Q), CHUNK):
-        Du, Dv = _hodographs(np.asarray(Q[k:k + CHUNK], dtype=np.float64))
-        S_x = np.einsum("ai,bj,lijc->labc", B2, B3, Du, optimize=True)
-        S_y = np.einsum("ai,bj,lijc->labc", B3, B2, Dv, optimize=True)
+        P = np.asarray(Q[k:k + CHUNK], dtype=np.float64)
+        S_x = np.einsum("ai,bj,lijc->labc", dB, B, P, optimize=True)
+        S_y = np.einsum("ai,bj,lijc->labc", B, dB, P, optimize=True)
         element = np.linalg.norm(np.cross(S_x, S_y), axis=-1)
         out[k:k + CHUNK] = np.einsum("a,b,lab->l", w, w, element)
     return out
